@@ -1,0 +1,169 @@
+"""Who may publish what: the router's ``access_control`` and ``usrpwd`` sections.
+
+The router is the only place where Zenoh enforces access control, so the
+policy below is written from the router's point of view: *ingress* is a
+message arriving at the router from a client, *egress* a message the router
+forwards to a client.  Every process authenticates with a username
+(``transport/auth/usrpwd``) and the policy names those usernames:
+
+========== =================================================================
+username   may
+========== =================================================================
+``world``  put ``clock``, ``state``; declare the queryable ``sense/*`` and
+           reply on it; subscribe to ``ready/*``, ``cmd/*``, ``event/*``;
+           declare ``alive/world``; watch ``alive/*``
+``agent-i`` put ``event/i``, ``ready/i``, ``cmd/i``; query ``sense/i``;
+           subscribe to ``clock`` and ``event/*``; declare ``alive/i``;
+           watch ``alive/*``
+``viewer`` subscribe to ``state`` and ``clock``; watch ``alive/*``
+========== =================================================================
+
+Everything else is denied (``default_permission: "deny"``).  A denied put is
+dropped silently at the router, a denied query gets no reply, a denied
+declaration is simply not propagated: nothing fails on the sender's side.
+
+Which ``messages``/``flows`` each capability needs was established against
+eclipse-zenoh 1.10.2 by ablation (``tests/test_acl.py``): every rule this
+module emits is necessary for some legitimate flow, and the rogue checks
+show what it keeps out.  See :data:`CAPABILITIES` for the mapping.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+#: Username of the world process.
+WORLD = "world"
+#: Username of a passive viewer / recorder.
+VIEWER = "viewer"
+
+
+def agent_user(i: int) -> str:
+    """Username of agent ``i``: ``agent-<i>``."""
+    return f"agent-{i}"
+
+
+def all_users(n_agents: int) -> list[str]:
+    """Every username a run of ``n_agents`` needs, world first."""
+    _check_n(n_agents)
+    return [WORLD, VIEWER] + [agent_user(i) for i in range(n_agents)]
+
+
+def _check_n(n_agents: int) -> None:
+    if not isinstance(n_agents, int) or isinstance(n_agents, bool) or n_agents < 1:
+        raise ValueError(f"n_agents must be an integer >= 1, got {n_agents!r}")
+
+
+def _check_run(run: str) -> None:
+    bad = set("/*$?#@ ")
+    if not isinstance(run, str) or not run or any(c in bad for c in run):
+        raise ValueError(
+            f"run must be a non-empty key chunk without '/', '*', '$', '?', '#', '@' "
+            f"or spaces, got {run!r}")
+
+
+def _rule(rule_id: str, flows: list[str], messages: list[str], keys: list[str]) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": flows,
+            "messages": messages, "key_exprs": keys}
+
+
+#: Capabilities → (flows, messages) at the router, as proven with 1.10.2.
+#: ``publish``: a put travels client → router (ingress).  Its delivery to a
+#: subscriber is the subscriber's ``receive`` capability (egress put).
+#: ``subscribe``: the declaration arrives (ingress declare_subscriber).
+#: ``query``: the query arrives (ingress query) and its replies are sent back
+#: to the querier (egress reply).  ``answer``: the queryable declaration
+#: arrives (ingress declare_queryable), queries are forwarded to it (egress
+#: query) and its replies arrive (ingress reply).  ``token``: ingress
+#: liveliness_token.  ``watch``: ingress declare_liveliness_subscriber and
+#: liveliness_query, egress liveliness_token (the tokens it hears about).
+CAPABILITIES: dict[str, list[tuple[str, str]]] = {
+    "publish": [("ingress", "put")],
+    "subscribe": [("ingress", "declare_subscriber"), ("egress", "put")],
+    "query": [("ingress", "query"), ("egress", "reply")],
+    "answer": [("ingress", "declare_queryable"), ("egress", "query"), ("ingress", "reply")],
+    "token": [("ingress", "liveliness_token")],
+    "watch": [("ingress", "declare_liveliness_subscriber"), ("ingress", "liveliness_query"),
+              ("egress", "liveliness_token")],
+}
+
+
+def _capability_rules(rule_id: str, capability: str, keys: list[str]) -> list[dict]:
+    """The allow rules granting ``capability`` on ``keys`` (one rule per flow)."""
+    by_flow: dict[str, list[str]] = {}
+    for flow, message in CAPABILITIES[capability]:
+        by_flow.setdefault(flow, []).append(message)
+    return [_rule(f"{rule_id}-{flow}", [flow], msgs, keys)
+            for flow, msgs in sorted(by_flow.items())]
+
+
+def _grants(run: str, n_agents: int) -> list[tuple[str, str, list[str], list[str]]]:
+    """``(rule_id, capability, keys, subjects)`` for every grant of a run."""
+    p = f"swarm/{run}"
+    agents = [agent_user(i) for i in range(n_agents)]
+    everyone = [WORLD, VIEWER] + agents
+    grants: list[tuple[str, str, list[str], list[str]]] = [
+        ("world-publish", "publish", [f"{p}/clock", f"{p}/state"], [WORLD]),
+        ("world-answer", "answer", [f"{p}/sense/*"], [WORLD]),
+        ("world-listen", "subscribe", [f"{p}/ready/*", f"{p}/cmd/*", f"{p}/event/*"], [WORLD]),
+        ("world-token", "token", [f"{p}/alive/world"], [WORLD]),
+        ("agents-listen", "subscribe", [f"{p}/clock", f"{p}/event/*"], agents),
+        ("viewer-listen", "subscribe", [f"{p}/state", f"{p}/clock"], [VIEWER]),
+        ("watch-alive", "watch", [f"{p}/alive/*"], everyone),
+    ]
+    for i, user in enumerate(agents):
+        grants += [
+            (f"{user}-publish", "publish", [f"{p}/event/{i}", f"{p}/ready/{i}", f"{p}/cmd/{i}"], [user]),
+            (f"{user}-query", "query", [f"{p}/sense/{i}"], [user]),
+            (f"{user}-token", "token", [f"{p}/alive/{i}"], [user]),
+        ]
+    return grants
+
+
+def acl_config(run: str, n_agents: int) -> dict[str, Any]:
+    """The ``access_control`` section for run ``run`` with agents ``0..n_agents-1``.
+
+    Default deny; one subject per username; each policy joins the rules of
+    one grant with the subjects holding it.  The result is plain JSON and can
+    be inserted with ``Config.insert_json5("access_control", json.dumps(...))``
+    or written under ``access_control`` in a ``zenohd -c`` file.
+    """
+    _check_run(run)
+    _check_n(n_agents)
+    rules: list[dict] = []
+    policies: list[dict] = []
+    for rule_id, capability, keys, subjects in _grants(run, n_agents):
+        granted = _capability_rules(rule_id, capability, keys)
+        rules += granted
+        policies.append({"id": rule_id, "rules": [r["id"] for r in granted],
+                         "subjects": list(subjects)})
+    subjects = [{"id": user, "usernames": [user]} for user in all_users(n_agents)]
+    log.debug("acl for run %r, %d agents: %d rules, %d policies",
+              run, n_agents, len(rules), len(policies))
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def auth_config(dictionary_file: str | Path) -> dict[str, Any]:
+    """The router's ``transport/auth`` section: ``usrpwd`` with ``dictionary_file``.
+
+    ``dictionary_file`` holds one ``user:password`` line per process
+    (see :mod:`swarm.deploy.keys`).
+    """
+    path = Path(dictionary_file)
+    if not path.is_file():
+        raise FileNotFoundError(f"usrpwd dictionary file not found: {path}")
+    return {"usrpwd": {"dictionary_file": str(path.resolve())}}
+
+
+def client_auth_config(user: str, password: str) -> dict[str, Any]:
+    """A client's ``transport/auth`` section for ``user``/``password``."""
+    if not user or ":" in user:
+        raise ValueError(f"bad username {user!r} (empty or contains ':')")
+    if not password:
+        raise ValueError(f"empty password for user {user!r}")
+    return {"usrpwd": {"user": user, "password": password}}

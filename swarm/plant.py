@@ -1,0 +1,100 @@
+"""Plants: the near-identity diffeomorphism, unicycles with Robotarium wheel
+limits, single integrators, and the Robotarium's violation tallies.
+
+All functions are vectorised over robots and pure.  The operations mirror
+Robotarium's ``rps`` (``create_si_to_uni_dynamics``, ``_uni_to_diff``,
+``_threshold``, forward-Euler ``step`` with heading wrap).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class UnicycleParams:
+    l_m: float = 0.05                 #: projection distance of the controlled point [m]
+    wheel_radius_m: float = 0.016
+    base_length_m: float = 0.105
+    max_wheel_speed_rad_s: float = 12.5
+    footprint_radius_m: float = 0.055  #: collision footprint (Robotarium diameter 0.11 m)
+
+
+def controlled_point(pose: np.ndarray, l_m: float) -> np.ndarray:
+    """p_i = (x + l cos θ, y + l sin θ) for unicycle poses ``(N, 3)``."""
+    return np.stack([pose[:, 0] + l_m * np.cos(pose[:, 2]),
+                     pose[:, 1] + l_m * np.sin(pose[:, 2])], axis=1)
+
+
+def si_to_unicycle(u: np.ndarray, theta: np.ndarray, l_m: float) -> np.ndarray:
+    """Map single-integrator velocities ``u`` (N, 2) of the controlled points to
+    unicycle commands (v, ω) (N, 2) by the near-identity diffeomorphism."""
+    c = np.cos(theta)
+    s = np.sin(theta)
+    v = c * u[:, 0] + s * u[:, 1]
+    w = (1.0 / l_m) * (-s * u[:, 0] + c * u[:, 1])
+    return np.stack([v, w], axis=1)
+
+
+def clip_wheels(cmd: np.ndarray, prm: UnicycleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Clip each wheel's speed to its limit; returns (clipped (N, 2), saturated (N,))."""
+    r, L = prm.wheel_radius_m, prm.base_length_m
+    left = (1.0 / (2.0 * r)) * (2.0 * cmd[:, 0] - L * cmd[:, 1])
+    right = (1.0 / (2.0 * r)) * (2.0 * cmd[:, 0] + L * cmd[:, 1])
+    wmax = prm.max_wheel_speed_rad_s
+    sat = (np.abs(left) > wmax) | (np.abs(right) > wmax)
+    left = np.clip(left, -wmax, wmax)
+    right = np.clip(right, -wmax, wmax)
+    v = (r / 2.0) * (left + right)
+    w = (r / L) * (right - left)
+    return np.stack([v, w], axis=1), sat
+
+
+def unicycle_step(pose: np.ndarray, cmd: np.ndarray, dt: float) -> np.ndarray:
+    """Forward-Euler unicycle step, heading wrapped to (−π, π]."""
+    out = pose.copy()
+    out[:, 0] = pose[:, 0] + dt * np.cos(pose[:, 2]) * cmd[:, 0]
+    out[:, 1] = pose[:, 1] + dt * np.sin(pose[:, 2]) * cmd[:, 0]
+    th = pose[:, 2] + dt * cmd[:, 1]
+    out[:, 2] = np.arctan2(np.sin(th), np.cos(th))
+    return out
+
+
+def single_integrator_step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """x ← x + dt·u."""
+    return x + dt * u
+
+
+def pairwise_min_distance(p: np.ndarray) -> float:
+    """Smallest distance between any two points (inf for fewer than two)."""
+    n = len(p)
+    if n < 2:
+        return float("inf")
+    diff = p[None, :, :] - p[:, None, :]
+    d2 = (diff * diff).sum(axis=-1)
+    iu = np.triu_indices(n, k=1)
+    return float(np.sqrt(d2[iu].min()))
+
+
+def boundary_violations(pose: np.ndarray, arena: tuple[tuple[float, float], ...] | None) -> np.ndarray:
+    """Robots whose centre lies outside the arena box ((xmin, xmax), (ymin, ymax)…)."""
+    n = len(pose)
+    if arena is None:
+        return np.zeros(n, dtype=bool)
+    out = np.zeros(n, dtype=bool)
+    for d, (lo, hi) in enumerate(arena):
+        out |= (pose[:, d] < lo) | (pose[:, d] > hi)
+    return out
+
+
+def collision_violations(centres: np.ndarray, footprint_radius_m: float) -> np.ndarray:
+    """Robots whose footprint (disc/ball) touches another robot's."""
+    n = len(centres)
+    if n < 2 or footprint_radius_m <= 0:
+        return np.zeros(n, dtype=bool)
+    diff = centres[None, :, :] - centres[:, None, :]
+    d2 = (diff * diff).sum(axis=-1)
+    np.fill_diagonal(d2, np.inf)
+    return (d2 < (2.0 * footprint_radius_m) ** 2).any(axis=1)

@@ -1,0 +1,118 @@
+"""Collects a run tick by tick and writes it in the schema of :mod:`swarm.results`.
+
+Used by the reference simulator and by the world process, so a simulated and
+an emulated run produce the same files.  Arrays are preallocated for the
+scenario's ticks; :meth:`Recorder.write` writes the ticks recorded so far, so
+an interrupted run still leaves a valid (partial, ``complete = false``) run.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm import metrics
+from swarm.results import SUMMARY_SCHEMA, write_summary, write_trajectory
+
+
+class Recorder:
+    def __init__(self, sc, mode: str):
+        self.sc = sc
+        self.mode = mode
+        k, n, d = sc.ticks, sc.n, sc.dim
+        pdim = 3 if sc.unicycle else d
+        self.a: dict[str, np.ndarray] = {
+            "t": np.arange(k) * sc.dt,
+            "p": np.full((k, n, d), np.nan),
+            "pose": np.full((k, n, pdim), np.nan),
+            "triggered": np.zeros((k, n), dtype=bool),
+            "cbf_event": np.zeros((k, n), dtype=bool),
+            "qp_active": np.zeros((k, n), dtype=bool),
+            "u_bar": np.zeros((k, n, d)),
+            "u": np.zeros((k, n, d)),
+            "e_norm": np.zeros((k, n)),
+            "threshold": np.zeros((k, n)),
+            "trigger_lhs": np.zeros((k, n)),
+            "F": np.zeros(k),
+            "min_dist": np.zeros(k),
+            "cmd": np.zeros((k, n, 2)),
+            "alive": np.ones((k, n), dtype=bool),
+            "edges": np.asarray(sc.edges),
+            "desired": np.asarray(sc.desired),
+        }
+        self.ticks = 0
+        self.t0 = time.perf_counter()
+        self.extra: dict[str, Any] = {}
+
+    def state(self, k: int, pose: np.ndarray, p: np.ndarray, F: float) -> None:
+        """Record the true state sampled before the plant step of tick k."""
+        self.a["pose"][k] = pose
+        self.a["p"][k] = p
+        self.a["F"][k] = F
+        self.a["min_dist"][k] = metrics.min_pairwise_distance(p)
+        self.ticks = max(self.ticks, k + 1)
+
+    def control(self, k: int, rows, *, triggered, cbf_event, qp_active, u_bar, u,
+                e_norm, threshold, trigger_lhs, cmd=None) -> None:
+        """Record the controllers' decisions of tick k for agents ``rows``."""
+        a = self.a
+        a["triggered"][k, rows] = triggered
+        a["cbf_event"][k, rows] = cbf_event
+        a["qp_active"][k, rows] = qp_active
+        a["u_bar"][k, rows] = u_bar
+        a["u"][k, rows] = u
+        a["e_norm"][k, rows] = e_norm
+        a["threshold"][k, rows] = threshold
+        a["trigger_lhs"][k, rows] = trigger_lhs
+        if cmd is not None:
+            a["cmd"][k, rows] = cmd
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        k = self.ticks
+        out = {}
+        for name, arr in self.a.items():
+            out[name] = arr if name in ("edges", "desired") else arr[:k]
+        return out
+
+    def summary(self, *, complete: bool, violations, qp, wall_s: float | None = None) -> dict[str, Any]:
+        arr = self.arrays()
+        tau1 = arr["triggered"].sum(axis=0)
+        tau2 = arr["cbf_event"].sum(axis=0)
+        s = {
+            "schema": SUMMARY_SCHEMA,
+            "scenario": self.sc.name,
+            "mode": self.mode,
+            "complete": bool(complete),
+            "N": self.sc.n,
+            "ticks": self.ticks,
+            "dt": self.sc.dt,
+            "tau1": float(tau1.mean()),
+            "tau2": float(tau2.mean()),
+            "tau": float((tau1 + tau2).mean()),
+            "tau1_per_agent": tau1.tolist(),
+            "tau2_per_agent": tau2.tolist(),
+            "F_T": float(arr["F"][-1]) if self.ticks else float("nan"),
+            "J_F": metrics.integral_formation_error(arr["F"], self.sc.dt),
+            "min_distance": float(np.min(arr["min_dist"])) if self.ticks else float("nan"),
+            "violations": violations.to_dict(),
+            "qp": {"solves": int(qp.solves), "fallbacks": int(qp.fallbacks)},
+            "wall_s": float(time.perf_counter() - self.t0 if wall_s is None else wall_s),
+            "trigger": self.sc.trigger,
+            "Ts": self.sc.Ts,
+            "event_latency": self.sc.event_latency,
+            "seed": self.sc.seed,
+            "warnings": list(self.sc.warnings),
+        }
+        s.update(self.extra)
+        return s
+
+    def write(self, out_dir: str | Path, *, complete: bool, violations, qp, wall_s=None) -> dict[str, Any]:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        write_trajectory(out, self.arrays())
+        s = self.summary(complete=complete, violations=violations, qp=qp, wall_s=wall_s)
+        write_summary(out, s)
+        return s

@@ -1,0 +1,501 @@
+"""Scenarios: a strict TOML schema, validated once, then frozen.
+
+A scenario is selected by name (a file shipped in ``swarm/scenarios/``) or by
+path.  ``--set key=value`` overrides any key before validation; ``key`` is a
+dotted path (``graph.kind``) or a bare name that is unique in the schema
+(``alpha``, ``Ts``, ``sigma``…).  Unknown keys, wrong types and impossible
+values are :class:`ScenarioError` naming the key and the value.  A desired
+distance at or below δ_min and a non-rigid graph are warnings: the paper's own
+V has a pair below δ_min and its cycle graph is not rigid, and both must run.
+
+Schema (types; defaults in brackets)::
+
+    name str            description str [""]       n int (agents)
+    dim 2|3             plant "unicycle"|"single_integrator"
+    dt float>0 [s]      ticks int>0                 seed int [0]
+    alpha float>0       sigma float in (0,1)
+    trigger "event"|"periodic" ["event"]            Ts float>0 [s] [dt]
+    event_latency int>=0 [0]                        delta_min float>0 [m]
+    gamma float>0       u_max float>0 [m/s]
+    [initial] kind "circle" (radius, start_angle_deg [0], heading_deg [0])
+              | "fibonacci_sphere" (radius) | "points" (points, headings_deg [0…])
+    [graph]   kind "complete" | "cycle" | "disk" (radius) | "edges" (edges)
+    [formation] kind "v" (apex_angle_deg, arm_distances) | "points" (points)
+              | "distances" (distances = [[i, j, d], …]) | "hemisphere_split"
+                (cross_distance) | "initial"
+    [robot]   l_m [0.05], wheel_radius_m [0.016], base_length_m [0.105],
+              max_wheel_speed_rad_s [12.5], footprint_radius_m [0.055 unicycle, 0 SI]
+    [arena]   x [lo, hi], y [lo, hi] (, z)   — absent: no arena
+    [emulator] phase_timeout_s [5.0], start_timeout_s [30.0],
+              watchdog_s [0.5] (realtime: stop a robot whose commands stop),
+              sense_buffer [64] (ticks of past senses an agent keeps)
+    [faults]  see :mod:`swarm.faults`
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm import formation as fm
+from swarm import graph as gr
+from swarm.plant import UnicycleParams
+from swarm.rigidity import is_infinitesimally_rigid
+
+
+class ScenarioError(ValueError):
+    """A scenario (file or override) is invalid; the message names the key."""
+
+
+class ScenarioWarning(UserWarning):
+    """A scenario is valid but questionable (δ̃ ≤ δ_min, non-rigid graph)."""
+
+
+_NUM = (int, float)
+
+#: key -> (allowed python types, required?) for the top level.
+_TOP: dict[str, tuple[tuple[type, ...], bool]] = {
+    "name": ((str,), True), "description": ((str,), False), "n": ((int,), True),
+    "dim": ((int,), True), "plant": ((str,), True), "dt": (_NUM, True),
+    "ticks": ((int,), True), "seed": ((int,), False), "alpha": (_NUM, True),
+    "sigma": (_NUM, True), "trigger": ((str,), False), "Ts": (_NUM, False),
+    "event_latency": ((int,), False), "delta_min": (_NUM, True), "gamma": (_NUM, True),
+    "u_max": (_NUM, True),
+}
+_TABLES: dict[str, dict[str, tuple[type, ...]]] = {
+    "initial": {"kind": (str,), "radius": _NUM, "start_angle_deg": _NUM, "heading_deg": _NUM,
+                "points": (list,), "headings_deg": (list,)},
+    "graph": {"kind": (str,), "radius": _NUM, "edges": (list,)},
+    "formation": {"kind": (str,), "apex_angle_deg": _NUM, "arm_distances": (list,),
+                  "points": (list,), "distances": (list,), "cross_distance": _NUM},
+    "robot": {"l_m": _NUM, "wheel_radius_m": _NUM, "base_length_m": _NUM,
+              "max_wheel_speed_rad_s": _NUM, "footprint_radius_m": _NUM},
+    "arena": {"x": (list,), "y": (list,), "z": (list,)},
+    "emulator": {"phase_timeout_s": _NUM, "start_timeout_s": _NUM, "watchdog_s": _NUM,
+                 "sense_buffer": (int,)},
+    "faults": {},  # validated by swarm.faults
+}
+_KINDS = {
+    "initial": ("circle", "fibonacci_sphere", "points"),
+    "graph": ("complete", "cycle", "disk", "edges"),
+    "formation": ("v", "points", "distances", "hemisphere_split", "initial"),
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario with everything derived from it (read-only arrays)."""
+
+    raw: dict[str, Any]
+    name: str
+    description: str
+    n: int
+    dim: int
+    plant: str
+    dt: float
+    ticks: int
+    seed: int
+    alpha: float
+    sigma: float
+    trigger: str
+    Ts: float
+    period_ticks: int
+    event_latency: int
+    delta_min: float
+    gamma: float
+    u_max: float
+    robot: UnicycleParams
+    arena: tuple[tuple[float, float], ...] | None
+    emulator: dict[str, float]
+    edges: np.ndarray            #: (M, 2)
+    desired: np.ndarray          #: (M,) δ̃ of each edge [m]
+    neighbours: tuple[np.ndarray, ...]
+    initial_pose: np.ndarray     #: (N, 3) unicycle or (N, D) single integrator
+    target_points: np.ndarray | None  #: (N, D) a placement realising δ̃, when known
+    source: str = ""
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def unicycle(self) -> bool:
+        return self.plant == "unicycle"
+
+    def desired_sq(self, i: int) -> np.ndarray:
+        """δ̃_ij² for agent i's neighbours, in neighbour order."""
+        return self._dd2[i]
+
+    @property
+    def _dd2(self) -> tuple[np.ndarray, ...]:
+        cache = self.__dict__.get("_dd2_cache")
+        if cache is None:
+            lookup = {(int(a), int(b)): float(d) for (a, b), d in zip(self.edges, self.desired)}
+            cache = tuple(np.array([lookup[(min(i, j), max(i, j))] ** 2 for j in nb], dtype=float)
+                          for i, nb in enumerate(self.neighbours))
+            object.__setattr__(self, "_dd2_cache", cache)
+        return cache
+
+    def faults_dict(self) -> dict[str, Any]:
+        return copy.deepcopy(self.raw.get("faults", {}))
+
+    def to_toml_dict(self) -> dict[str, Any]:
+        return copy.deepcopy(self.raw)
+
+
+# ----------------------------------------------------------------- loading
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    files = resources.files("swarm") / "scenarios"
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def read_raw(name_or_path: str | Path) -> tuple[dict[str, Any], str]:
+    """The raw TOML table of a scenario given by built-in name or path."""
+    s = str(name_or_path)
+    path = Path(s)
+    if path.suffix == ".toml" or path.exists():
+        if not path.exists():
+            raise ScenarioError(f"scenario file {s!r} does not exist")
+        text, source = path.read_text(), str(path)
+    else:
+        res = resources.files("swarm") / "scenarios" / f"{s}.toml"
+        if not res.is_file():
+            raise ScenarioError(f"unknown scenario {s!r}; built-in scenarios: {', '.join(builtin_names())}")
+        text, source = res.read_text(), f"builtin:{s}"
+    try:
+        return tomllib.loads(text), source
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+
+
+def load(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Read, override (``key=value`` strings), validate and freeze a scenario."""
+    raw, source = read_raw(name_or_path)
+    raw = apply_overrides(raw, overrides)
+    return validate(raw, source=source)
+
+
+def _leaf_paths() -> dict[str, list[str]]:
+    leaves: dict[str, list[str]] = {}
+    for k in _TOP:
+        leaves.setdefault(k, []).append(k)
+    for t, keys in _TABLES.items():
+        for k in keys:
+            leaves.setdefault(k, []).append(f"{t}.{k}")
+    return leaves
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value as TOML (``0.05``, ``true``, ``[1, 2]``, ``"x"``), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """Apply ``key=value`` overrides to a raw scenario table (returns a copy)."""
+    out = copy.deepcopy(raw)
+    leaves = _leaf_paths()
+    for item in overrides:
+        if "=" not in item:
+            raise ScenarioError(f"--set {item!r}: expected key=value")
+        key, text = (s.strip() for s in item.split("=", 1))
+        if not key:
+            raise ScenarioError(f"--set {item!r}: empty key")
+        if "." not in key:
+            paths = leaves.get(key)
+            if not paths:
+                raise ScenarioError(f"--set {key}: unknown key; known keys: {', '.join(sorted(leaves))}")
+            if len(paths) > 1:
+                raise ScenarioError(f"--set {key}: ambiguous, say one of {', '.join(paths)}")
+            key = paths[0]
+        parts = key.split(".")
+        node = out
+        for p in parts[:-1]:
+            if p not in _TABLES:
+                raise ScenarioError(f"--set {key}: unknown table {p!r}")
+            node = node.setdefault(p, {})
+        node[parts[-1]] = parse_value(text)
+    return out
+
+
+# -------------------------------------------------------------- validation
+
+def _err(key: str, value: Any, why: str) -> ScenarioError:
+    return ScenarioError(f"{key} = {value!r}: {why}")
+
+
+def _check_type(key: str, value: Any, types: tuple[type, ...]) -> None:
+    if isinstance(value, bool) or not isinstance(value, types):
+        names = "/".join(t.__name__ for t in types)
+        raise _err(key, value, f"expected {names}, got {type(value).__name__}")
+
+
+def _get(table: dict, name: str, key: str, default: Any = None, required: bool = False) -> Any:
+    if key not in table:
+        if required:
+            raise ScenarioError(f"{name}.{key} is required")
+        return default
+    return table[key]
+
+
+def _positive(key: str, value: float) -> float:
+    value = float(value)
+    if not (value > 0 and math.isfinite(value)):
+        raise _err(key, value, "must be > 0")
+    return value
+
+
+def _points(key: str, value: Any, n: int, dim: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise _err(key, value, "expected a list of coordinate lists") from None
+    if arr.shape != (n, dim):
+        raise _err(key, f"shape {arr.shape}", f"expected {n} points of dimension {dim} (n = {n}, dim = {dim})")
+    if not np.all(np.isfinite(arr)):
+        raise _err(key, value, "coordinates must be finite")
+    return arr
+
+
+def validate(raw: dict[str, Any], source: str = "") -> Scenario:
+    """Validate a raw scenario table and derive the graph, distances and placement."""
+    if not isinstance(raw, dict):
+        raise ScenarioError("a scenario must be a TOML table")
+    for key, value in raw.items():
+        if key in _TOP:
+            _check_type(key, value, _TOP[key][0])
+        elif key in _TABLES:
+            if not isinstance(value, dict):
+                raise _err(key, value, "expected a table")
+            if key != "faults":
+                for sub, v in value.items():
+                    if sub not in _TABLES[key]:
+                        raise ScenarioError(f"{key}.{sub}: unknown key; known: {', '.join(_TABLES[key])}")
+                    _check_type(f"{key}.{sub}", v, _TABLES[key][sub])
+        else:
+            raise ScenarioError(f"{key}: unknown key; known keys: {', '.join(list(_TOP) + list(_TABLES))}")
+    for key, (_, required) in _TOP.items():
+        if required and key not in raw:
+            raise ScenarioError(f"{key} is required")
+
+    warn: list[str] = []
+    n = raw["n"]
+    if n < 2:
+        raise _err("n", n, "need at least 2 agents")
+    dim = raw["dim"]
+    if dim not in (2, 3):
+        raise _err("dim", dim, "must be 2 or 3")
+    plant = raw["plant"]
+    if plant not in ("unicycle", "single_integrator"):
+        raise _err("plant", plant, 'must be "unicycle" or "single_integrator"')
+    if plant == "unicycle" and dim != 2:
+        raise _err("dim", dim, "unicycles live in the plane: dim must be 2")
+    dt = _positive("dt", raw["dt"])
+    ticks = raw["ticks"]
+    if ticks < 1:
+        raise _err("ticks", ticks, "must be >= 1")
+    alpha = _positive("alpha", raw["alpha"])
+    sigma = float(raw["sigma"])
+    if not 0.0 < sigma < 1.0:
+        raise _err("sigma", sigma, "must lie in (0, 1)")
+    gamma = _positive("gamma", raw["gamma"])
+    delta_min = _positive("delta_min", raw["delta_min"])
+    u_max = _positive("u_max", raw["u_max"])
+    trigger = raw.get("trigger", "event")
+    if trigger not in ("event", "periodic"):
+        raise _err("trigger", trigger, 'must be "event" or "periodic"')
+    ts = _positive("Ts", raw.get("Ts", dt))
+    period = ts / dt
+    period_ticks = int(round(period))
+    if period_ticks < 1 or abs(period - period_ticks) > 1e-6 * max(1.0, period):
+        raise _err("Ts", ts, f"must be a whole multiple of dt = {dt} (Ts/dt = {period:.6g})")
+    latency = raw.get("event_latency", 0)
+    if latency < 0:
+        raise _err("event_latency", latency, "must be >= 0 ticks")
+    seed = raw.get("seed", 0)
+
+    # Initial placement.
+    init = raw.get("initial")
+    if init is None:
+        raise ScenarioError("initial is required (a table with kind = ...)")
+    kind = _get(init, "initial", "kind", required=True)
+    if kind not in _KINDS["initial"]:
+        raise _err("initial.kind", kind, f"must be one of {', '.join(_KINDS['initial'])}")
+    headings = np.zeros(n)
+    if kind == "circle":
+        if dim != 2:
+            raise _err("initial.kind", kind, "a circle placement needs dim = 2")
+        radius = _positive("initial.radius", _get(init, "initial", "radius", required=True))
+        start = math.radians(float(init.get("start_angle_deg", 0.0)))
+        pts = fm.circle_placement(n, radius, start)
+        headings[:] = math.radians(float(init.get("heading_deg", 0.0)))
+    elif kind == "fibonacci_sphere":
+        if dim != 3:
+            raise _err("initial.kind", kind, "a Fibonacci sphere needs dim = 3")
+        radius = _positive("initial.radius", _get(init, "initial", "radius", required=True))
+        pts = fm.fibonacci_sphere(n, radius)
+    else:
+        pts = _points("initial.points", _get(init, "initial", "points", required=True), n, dim)
+        if "headings_deg" in init:
+            h = np.asarray(init["headings_deg"], dtype=float)
+            if h.shape != (n,):
+                raise _err("initial.headings_deg", init["headings_deg"], f"expected {n} headings")
+            headings = np.radians(h)
+    diff = pts[None] - pts[:, None]
+    d0 = np.sqrt((diff * diff).sum(-1)) + np.eye(n)
+    if d0.min() <= 0.0:
+        i, j = np.unravel_index(np.argmin(d0), d0.shape)
+        raise _err("initial", f"agents {i} and {j}", "start collocated")
+
+    # Graph.
+    g = raw.get("graph")
+    if g is None:
+        raise ScenarioError("graph is required (a table with kind = ...)")
+    gkind = _get(g, "graph", "kind", required=True)
+    if gkind not in _KINDS["graph"]:
+        raise _err("graph.kind", gkind, f"must be one of {', '.join(_KINDS['graph'])}")
+    if gkind == "complete":
+        edges = gr.complete_edges(n)
+    elif gkind == "cycle":
+        edges = gr.cycle_edges(n)
+    elif gkind == "disk":
+        edges = gr.disk_edges(pts, _positive("graph.radius", _get(g, "graph", "radius", required=True)))
+    else:
+        try:
+            edges = gr.normalise_edges(_get(g, "graph", "edges", required=True), n)
+        except (ValueError, TypeError) as exc:
+            raise _err("graph.edges", g.get("edges"), str(exc)) from None
+    if not gr.is_connected(n, edges):
+        raise _err("graph", gkind, f"the graph is disconnected ({len(edges)} edges on {n} agents)")
+
+    # Formation / desired distances.
+    f = raw.get("formation")
+    if f is None:
+        raise ScenarioError("formation is required (a table with kind = ...)")
+    fkind = _get(f, "formation", "kind", required=True)
+    if fkind not in _KINDS["formation"]:
+        raise _err("formation.kind", fkind, f"must be one of {', '.join(_KINDS['formation'])}")
+    target = None
+    if fkind == "v":
+        if dim != 2:
+            raise _err("formation.kind", fkind, "a V formation needs dim = 2")
+        apex = float(_get(f, "formation", "apex_angle_deg", required=True))
+        if not 0.0 < apex < 360.0:
+            raise _err("formation.apex_angle_deg", apex, "must lie in (0, 360)")
+        arms = _get(f, "formation", "arm_distances", required=True)
+        if not arms or not all(isinstance(a, _NUM) and not isinstance(a, bool) and a > 0 for a in arms):
+            raise _err("formation.arm_distances", arms, "expected a list of positive distances")
+        try:
+            target = fm.v_formation(n, apex, arms)
+        except ValueError as exc:
+            raise _err("formation.arm_distances", arms, str(exc)) from None
+        desired = fm.distances_from_points(target, edges)
+    elif fkind == "points":
+        target = _points("formation.points", _get(f, "formation", "points", required=True), n, dim)
+        desired = fm.distances_from_points(target, edges)
+    elif fkind == "initial":
+        target = pts.copy()
+        desired = fm.distances_from_points(pts, edges)
+    elif fkind == "hemisphere_split":
+        if dim != 3:
+            raise _err("formation.kind", fkind, "the hemisphere split needs dim = 3")
+        cross = _positive("formation.cross_distance", _get(f, "formation", "cross_distance", required=True))
+        desired = fm.hemisphere_split_distances(pts, edges, cross)
+    else:
+        triples = _get(f, "formation", "distances", required=True)
+        lookup = {}
+        for t in triples:
+            if not (isinstance(t, list) and len(t) == 3):
+                raise _err("formation.distances", t, "each entry is [i, j, distance]")
+            i, j, d = t
+            if not (isinstance(d, _NUM) and d > 0):
+                raise _err("formation.distances", t, "the distance must be > 0")
+            lookup[(min(int(i), int(j)), max(int(i), int(j)))] = float(d)
+        missing = [tuple(e) for e in edges.tolist() if tuple(e) not in lookup]
+        extra = [e for e in lookup if e not in {tuple(x) for x in edges.tolist()}]
+        if missing or extra:
+            raise _err("formation.distances", f"{len(lookup)} entries",
+                       f"must give exactly the graph's edges (missing {missing[:5]}, not edges {extra[:5]})")
+        desired = np.array([lookup[tuple(e)] for e in edges.tolist()])
+        bad = fm.triangle_violations(n, edges, desired)
+        if bad:
+            raise _err("formation.distances", f"triangle {bad[0]}",
+                       "no placement realises these distances (triangle inequality broken)")
+        if len(edges) == n * (n - 1) // 2 and not fm.edm_realisable(n, edges, desired, dim):
+            raise _err("formation.distances", "complete graph",
+                       f"no placement in R^{dim} realises these distances (not a Euclidean distance matrix)")
+    if target is not None and len(edges) == n * (n - 1) // 2:
+        pass  # points realise their distances by construction
+    if np.any(desired <= 0):
+        raise _err("formation", fkind, "desired distances must be > 0 (agents would coincide)")
+
+    low = [(int(i), int(j), float(d)) for (i, j), d in zip(edges, desired) if d <= delta_min]
+    if low:
+        warn.append(f"{len(low)} desired distance(s) at or below delta_min = {delta_min}: "
+                    + ", ".join(f"({i},{j}) {d:.4f} m" for i, j, d in low[:4])
+                    + " — the CBF will hold those pairs at delta_min")
+    placement = target if target is not None else pts
+    if not is_infinitesimally_rigid(placement, edges):
+        warn.append(f"the {gkind} graph is not infinitesimally rigid in R^{dim}: Theorem 1 does not "
+                    "guarantee convergence (Remark 2)")
+
+    robot_raw = raw.get("robot", {})
+    default_fp = 0.055 if plant == "unicycle" else 0.0
+    robot = UnicycleParams(
+        l_m=_positive("robot.l_m", robot_raw.get("l_m", 0.05)),
+        wheel_radius_m=_positive("robot.wheel_radius_m", robot_raw.get("wheel_radius_m", 0.016)),
+        base_length_m=_positive("robot.base_length_m", robot_raw.get("base_length_m", 0.105)),
+        max_wheel_speed_rad_s=_positive("robot.max_wheel_speed_rad_s", robot_raw.get("max_wheel_speed_rad_s", 12.5)),
+        footprint_radius_m=float(robot_raw.get("footprint_radius_m", default_fp)),
+    )
+    if robot.footprint_radius_m < 0:
+        raise _err("robot.footprint_radius_m", robot.footprint_radius_m, "must be >= 0")
+
+    arena = None
+    if "arena" in raw:
+        axes = []
+        for ax in ("x", "y", "z")[:dim]:
+            if ax not in raw["arena"]:
+                raise ScenarioError(f"arena.{ax} is required when an arena is given")
+            b = raw["arena"][ax]
+            if not (len(b) == 2 and all(isinstance(v, _NUM) for v in b) and b[0] < b[1]):
+                raise _err(f"arena.{ax}", b, "expected [lo, hi] with lo < hi")
+            axes.append((float(b[0]), float(b[1])))
+        arena = tuple(axes)
+
+    emu_raw = raw.get("emulator", {})
+    emulator = {
+        "phase_timeout_s": _positive("emulator.phase_timeout_s", emu_raw.get("phase_timeout_s", 5.0)),
+        "start_timeout_s": _positive("emulator.start_timeout_s", emu_raw.get("start_timeout_s", 30.0)),
+        "watchdog_s": _positive("emulator.watchdog_s", emu_raw.get("watchdog_s", 0.5)),
+        "sense_buffer": int(emu_raw.get("sense_buffer", 64)),
+    }
+    if emulator["sense_buffer"] < latency + 1:
+        raise _err("emulator.sense_buffer", emulator["sense_buffer"], f"must hold at least event_latency + 1 = {latency + 1} ticks")
+
+    if plant == "unicycle":
+        initial_pose = np.column_stack([pts, headings])
+    else:
+        initial_pose = pts.copy()
+
+    nbrs = tuple(gr.neighbour_lists(n, edges))
+    for w in warn:
+        warnings.warn(f"{raw['name']}: {w}", ScenarioWarning, stacklevel=3)
+    for arr in (edges, desired, initial_pose) + nbrs + ((target,) if target is not None else ()):
+        arr.setflags(write=False)
+    return Scenario(
+        raw=copy.deepcopy(raw), name=raw["name"], description=raw.get("description", ""), n=n, dim=dim,
+        plant=plant, dt=dt, ticks=ticks, seed=seed, alpha=alpha, sigma=sigma, trigger=trigger, Ts=ts,
+        period_ticks=period_ticks, event_latency=latency, delta_min=delta_min, gamma=gamma, u_max=u_max,
+        robot=robot, arena=arena, emulator=emulator, edges=edges, desired=desired, neighbours=nbrs,
+        initial_pose=initial_pose, target_points=target, source=source, warnings=tuple(warn),
+    )

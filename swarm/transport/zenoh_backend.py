@@ -1,0 +1,606 @@
+"""Zenoh backend of :class:`swarm.transport.base.Transport` (eclipse-zenoh 1.10).
+
+One :class:`ZenohTransport` is one Zenoh session.  In a local run the world's
+session is the router (``mode="router"``, ``listen=[endpoint]``) and every
+agent is a client of it (``mode="client"``, ``connect=[endpoint]``); for
+containers or several hosts a standalone router (a Python session in router
+mode, or ``zenohd``) plays that role.
+
+The session is configured explicitly so that a run only ever talks to the
+endpoints it was given: multicast scouting and gossip are off, the default
+listeners (``tcp/[::]:7447`` for routers, ``tcp/[::]:0`` for peers) are
+replaced by exactly ``listen``, timestamping and shared memory are off.
+
+Behaviour of zenoh 1.10.2 this module relies on (measured, see the tests and
+``bench/transport_latency.py``):
+
+* a client whose router is unreachable fails ``zenoh.open`` at once by
+  default (connection refused) and after ``transport/unicast/open_timeout``
+  (10 s) if the router is frozen; here ``connect/timeout_ms`` is set to
+  ``open_timeout_s`` and ``connect/exit_on_failure`` to true, so ``open``
+  retries (every 0.1 s, backing off to 1 s) until the router appears or the
+  time is up, then raises :class:`ConnectionError` naming the endpoints;
+* ``ZENOH_RUNTIME`` is read once, at the first ``zenoh.open`` of the
+  process; an invalid value makes that ``open`` panic
+  (``pyo3_runtime.PanicException``);
+* zenoh-python runs each callback-declared subscriber, queryable and
+  liveliness subscriber on its own Python thread (``pyo3-closure``) unless
+  the callback is declared ``indirect=False`` (``direct_callbacks=True``
+  here), in which case it runs on the Zenoh network thread;
+* liveliness is aggregated per key: a watcher sees a key appear when its
+  first token is declared and vanish when its last one goes; a SIGKILLed
+  client's token is reported gone in a few ms; a frozen one only after the
+  link lease (10 s);
+* closing a session whose router is gone returns at once; ``close`` is
+  nevertheless bounded by ``close_timeout_s``.
+
+Zenoh is imported lazily, when the first transport is created, so that
+``import swarm.transport`` stays light.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import socket
+import threading
+import time
+from types import ModuleType
+from typing import Any, Callable, Iterable, Sequence
+
+from swarm.transport.base import LivelinessCallback, QueryHandler, SampleCallback
+from swarm.transport.memory import (
+    CallbackGuard,
+    run_prefix,
+    strip_prefix,
+    validate_key_expr,
+    validate_run,
+)
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "ZENOH_RUNTIME",
+    "ZenohTransport",
+    "apply_zenoh_runtime_env",
+    "build_config_entries",
+    "free_tcp_endpoint",
+    "zenoh_runtime_env",
+]
+
+#: Zenoh runtime layout for small processes: one application worker thread
+#: that also does accept/tx/rx/net work (DESIGN.md, "ZENOH_RUNTIME").
+ZENOH_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), "
+                 "tx: (handover: app), rx: (handover: app), net: (handover: app))")
+
+_MODES = ("client", "peer", "router")
+
+
+def zenoh_runtime_env() -> dict[str, str]:
+    """Environment entries to give a child process before it opens Zenoh.
+
+    The launcher merges this into each child's environment.  It must be in the
+    environment before the child's first ``zenoh.open`` (Zenoh reads it once,
+    when its runtime starts).
+
+    :returns: ``{"ZENOH_RUNTIME": ZENOH_RUNTIME}``.
+    """
+    return {"ZENOH_RUNTIME": ZENOH_RUNTIME}
+
+
+def apply_zenoh_runtime_env(environ: Any = None) -> bool:
+    """Put :data:`ZENOH_RUNTIME` into this process's environment if absent.
+
+    Only has an effect if called before the process's first ``zenoh.open``.
+
+    :param environ: the mapping to update (default ``os.environ``).
+    :returns: whether the value was set (False if already present).
+    """
+    import os
+    env = os.environ if environ is None else environ
+    if "ZENOH_RUNTIME" in env:
+        return False
+    env["ZENOH_RUNTIME"] = ZENOH_RUNTIME
+    return True
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """Return ``"tcp/<host>:<port>"`` for a port that is free right now.
+
+    The port is found by binding port 0 and releasing it, so another process
+    could take it before it is used; good enough for tests and local runs.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port = s.getsockname()[1]
+    return f"tcp/{host}:{port}"
+
+
+def _zenoh() -> ModuleType:
+    """Import and return the zenoh module (lazily, on first use)."""
+    import zenoh  # noqa: PLC0415 - deliberately lazy
+    return zenoh
+
+
+def build_config_entries(mode: str, connect: Sequence[str], listen: Sequence[str],
+                         user: str | None = None, password: str | None = None,
+                         extra_config: dict[str, Any] | None = None,
+                         open_timeout_s: float = 10.0) -> list[tuple[str, Any]]:
+    """The ``(path, value)`` pairs the Zenoh config is built from, in order.
+
+    Pure function (no Zenoh import), so the choices are testable.
+
+    :param mode: ``"client"``, ``"peer"`` or ``"router"``.
+    :param connect: endpoints to connect to, e.g. ``"tcp/127.0.0.1:7447"``.
+    :param listen: endpoints to listen on (nothing else is bound).
+    :param user: user name for ``transport/auth/usrpwd`` (with ``password``).
+    :param password: password for ``transport/auth/usrpwd``.
+    :param extra_config: further ``{path: value}`` entries, applied last (so
+        they override), e.g. ``{"transport/link/tx/lease": 3000}``.
+    :param open_timeout_s: how long ``open`` retries the connect endpoints, s.
+    :raises ValueError: on a bad mode, missing endpoints or half credentials.
+    """
+    if mode not in _MODES:
+        raise ValueError(f"invalid zenoh mode {mode!r}: expected one of {_MODES}")
+    connect, listen = list(connect), list(listen)
+    for ep in connect + listen:
+        if not isinstance(ep, str) or "/" not in ep:
+            raise ValueError(f"invalid zenoh endpoint {ep!r}: expected e.g. "
+                             "'tcp/127.0.0.1:7447'")
+    if mode == "client" and not connect:
+        raise ValueError("a client session needs at least one connect endpoint "
+                         "(scouting is disabled)")
+    if (user is None) != (password is None):
+        raise ValueError("user and password must be given together")
+    if open_timeout_s < 0:
+        raise ValueError(f"open_timeout_s must be >= 0, got {open_timeout_s!r}")
+    entries: list[tuple[str, Any]] = [
+        ("mode", mode),
+        # Runs never discover strangers: only the endpoints given are used.
+        ("scouting/multicast/enabled", False),
+        ("scouting/gossip/enabled", False),
+        # With scouting off, waiting for scouted peers only delays open (0.5 s).
+        ("scouting/delay", 0),
+        ("listen/endpoints", listen),
+        ("listen/exit_on_failure", True),
+        ("connect/endpoints", connect),
+        ("timestamping/enabled", False),
+        # SHM segments would outlive SIGKILLed processes and each provider
+        # reserves a 16 MB pool (too much for 200 agents in a container).
+        ("transport/shared_memory/enabled", False),
+        ("adminspace/enabled", False),
+    ]
+    if connect:
+        entries += [
+            ("connect/timeout_ms", int(round(open_timeout_s * 1000))),
+            ("connect/exit_on_failure", True),
+            ("connect/retry", {"period_init_ms": 100, "period_max_ms": 1000,
+                               "period_increase_factor": 2}),
+        ]
+    if user is not None:
+        entries += [("transport/auth/usrpwd/user", user),
+                    ("transport/auth/usrpwd/password", password)]
+    entries += list((extra_config or {}).items())
+    return entries
+
+
+class _Handle:
+    """A declared Zenoh entity owned by a :class:`ZenohTransport`.
+
+    ``close()`` undeclares it; idempotent and thread-safe.
+    """
+
+    __slots__ = ("_owner", "_entity", "kind", "key", "_closed", "__weakref__")
+
+    def __init__(self, owner: "ZenohTransport", entity: Any, kind: str, key: str) -> None:
+        self._owner = owner
+        self._entity = entity
+        self.kind = kind
+        self.key = key
+        self._closed = False
+
+    def __repr__(self) -> str:
+        return f"<{self.kind} {self.key!r}{' closed' if self._closed else ''}>"
+
+    def close(self) -> None:
+        """Undeclare the entity.  Idempotent; never raises."""
+        if self._closed:
+            return
+        self._closed = True
+        self._owner._handles.pop(id(self), None)
+        try:
+            self._entity.undeclare()
+        except Exception as exc:  # noqa: BLE001 - e.g. session already closed
+            logger.debug("undeclare %r: %r", self, exc)
+
+
+class ZenohTransport:
+    """A :class:`~swarm.transport.base.Transport` over one Zenoh session.
+
+    :param run: run name; keys live under ``swarm/<run>/``.
+    :param mode: ``"client"`` (default), ``"peer"`` or ``"router"``.  A
+        router session listening on an endpoint is the router that client
+        sessions of other processes connect to.
+    :param connect: endpoints to connect to, e.g. ``["tcp/127.0.0.1:7447"]``.
+    :param listen: endpoints to listen on; nothing else is bound.
+    :param user: user name for the router's user/password authentication.
+    :param password: password for the router's user/password authentication.
+    :param extra_config: further Zenoh config ``{path: value}``, applied last.
+    :param open_timeout_s: how long to keep trying the connect endpoints
+        before raising :class:`ConnectionError`, s (default 10).
+    :param close_timeout_s: upper bound on :meth:`close`, s (default 2).
+    :param express: publish (and reply) without batching; lower latency for
+        the small, sparse messages of a lockstep run.
+    :param direct_callbacks: run callbacks on Zenoh's network thread instead
+        of one Python thread per subscription (fewer threads, lower latency,
+        but a callback that blocks, or calls :meth:`get`, stalls the whole
+        session; keep False unless callbacks only enqueue).
+    :raises ValueError: on a bad run name, mode or endpoint.
+    :raises ConnectionError: if the connect endpoints cannot be reached
+        within ``open_timeout_s``.
+    :raises OSError: if a listen endpoint cannot be bound.
+
+    Attributes:
+        run: the run name.
+        callback_errors: number of exceptions contained from callbacks.
+
+    After :meth:`close`, ``put`` is a no-op and ``get`` returns ``[]``;
+    declaring anything raises ``RuntimeError``.
+    """
+
+    def __init__(self, run: str, *, mode: str = "client", connect: Iterable[str] = (),
+                 listen: Iterable[str] = (), user: str | None = None,
+                 password: str | None = None, extra_config: dict[str, Any] | None = None,
+                 open_timeout_s: float = 10.0, close_timeout_s: float = 2.0,
+                 express: bool = True, direct_callbacks: bool = False) -> None:
+        self.run = validate_run(run)
+        self.mode = mode
+        self.connect = list(connect)
+        self.listen = list(listen)
+        self._prefix = run_prefix(run)
+        self._express = express
+        self._direct = direct_callbacks
+        self._close_timeout_s = close_timeout_s
+        self._guard = CallbackGuard(f"zenoh:{run}")
+        self._lock = threading.RLock()
+        self._handles: dict[int, _Handle] = {}
+        self._publishers: dict[str, Any] = {}
+        self._closed = False
+        entries = build_config_entries(mode, self.connect, self.listen, user, password,
+                                       extra_config, open_timeout_s)
+        self._z = _zenoh()
+        self._session = self._open(entries, open_timeout_s)
+        atexit.register(self.close)
+
+    # ---- opening ----------------------------------------------------------
+
+    def _open(self, entries: list[tuple[str, Any]], open_timeout_s: float) -> Any:
+        """Build the config and open the session, translating failures."""
+        z = self._z
+        config = z.Config()
+        for path, value in entries:
+            try:
+                config.insert_json5(path, json.dumps(value))
+            except Exception as exc:  # ZError
+                raise ValueError(f"invalid zenoh config {path}={value!r}: {exc}") from None
+        t0 = time.monotonic()
+        try:
+            session = z.open(config)
+        except Exception as exc:  # ZError; a PanicException is not an Exception
+            msg = str(exc).split(" at /", 1)[0]
+            if "listener" in msg.lower() or "bind" in msg.lower():
+                raise OSError(f"zenoh {self.mode} session for run {self.run!r} cannot "
+                              f"listen on {self.listen}: {msg}") from None
+            raise ConnectionError(
+                f"zenoh {self.mode} session for run {self.run!r} could not reach "
+                f"{self.connect} within {open_timeout_s:g} s "
+                f"(failed after {time.monotonic() - t0:.2f} s): {msg}") from None
+        logger.debug("zenoh %s session %s open for run %r (connect=%s listen=%s) in %.3f s",
+                     self.mode, session.zid(), self.run, self.connect, self.listen,
+                     time.monotonic() - t0)
+        return session
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else "open"
+        return f"<ZenohTransport run={self.run!r} mode={self.mode} {state}>"
+
+    # ---- introspection ----------------------------------------------------
+
+    @property
+    def callback_errors(self) -> int:
+        """Number of exceptions raised by this transport's callbacks."""
+        return self._guard.errors
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` has been called."""
+        return self._closed
+
+    @property
+    def zid(self) -> str:
+        """This session's Zenoh id (hex string)."""
+        return str(self._session.zid())
+
+    def connected_routers(self) -> list[str]:
+        """Zenoh ids of the routers this session is connected to now."""
+        if self._closed:
+            return []
+        return [str(z) for z in self._session.info.routers_zid()]
+
+    def wait_for_router(self, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:
+        """Wait until the session is connected to a router (e.g. after the
+        router restarted).  A router session returns True at once.
+
+        :param timeout_s: deadline, s.
+        :param poll_s: polling interval, s.
+        :returns: whether a router is connected.
+        """
+        if self.mode == "router":
+            return not self._closed
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.connected_routers():
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(poll_s)
+
+    def has_subscribers(self, key: str) -> bool:
+        """Whether some subscriber (here or remote) matches ``key`` now,
+        as far as this session knows (Zenoh matching status)."""
+        pub = self._publisher(self._full(key))
+        return bool(pub is not None and pub.matching_status)
+
+    def wait_for_subscribers(self, key: str, timeout_s: float = 5.0,
+                             poll_s: float = 0.005) -> bool:
+        """Wait until :meth:`has_subscribers` is true for ``key``.
+
+        :param timeout_s: deadline, s.
+        :param poll_s: polling interval, s.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.has_subscribers(key):
+                return True
+            if time.monotonic() >= deadline or self._closed:
+                return False
+            time.sleep(poll_s)
+
+    # ---- helpers ----------------------------------------------------------
+
+    def _full(self, key_expr: str) -> str:
+        """Validate a run-relative key expression and return it prefixed."""
+        validate_key_expr(key_expr)
+        return self._prefix + key_expr
+
+    def _callback(self, fn: Callable[[Any], None]) -> Any:
+        """Wrap ``fn`` in the handler type matching ``direct_callbacks``."""
+        return self._z.handlers.Callback(fn, indirect=not self._direct)
+
+    def _register(self, entity: Any, kind: str, key: str) -> _Handle:
+        """Track a declared entity so that close() undeclares it."""
+        handle = _Handle(self, entity, kind, key)
+        with self._lock:
+            self._handles[id(handle)] = handle
+            closed = self._closed
+        if closed:  # close() raced with this declaration
+            handle.close()
+            raise RuntimeError(f"{self!r}: closed during declaration")
+        return handle
+
+    def _check_open(self, what: str) -> None:
+        """Raise RuntimeError if the transport is closed."""
+        if self._closed:
+            raise RuntimeError(f"{self!r}: cannot declare {what} on a closed transport")
+
+    def _publisher(self, full_key: str) -> Any:
+        """Return the cached publisher of ``full_key`` (declared on first use);
+        None once closed."""
+        pub = self._publishers.get(full_key)
+        if pub is not None:
+            return pub
+        z = self._z
+        with self._lock:
+            if self._closed:
+                return None
+            pub = self._publishers.get(full_key)
+            if pub is None:
+                pub = self._session.declare_publisher(
+                    full_key, congestion_control=z.CongestionControl.BLOCK,
+                    express=self._express)
+                self._publishers[full_key] = pub
+        return pub
+
+    # ---- Transport --------------------------------------------------------
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key``: reliable, never dropped by a full
+        queue (congestion control BLOCK), fire and forget.  No-op once closed.
+
+        :raises ValueError: if ``key`` is not a valid key expression.
+        """
+        full = self._full(key)
+        if self._closed:
+            logger.debug("%r: put on %r after close dropped", self, key)
+            return
+        pub = self._publisher(full)
+        if pub is None:
+            return
+        try:
+            pub.put(payload)
+        except Exception:
+            if self._closed:  # lost a race with close()
+                return
+            raise
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> _Handle:
+        """Call ``callback(key, payload)`` for each sample matching
+        ``key_expr``; ``key`` is run-relative.  Exceptions are contained."""
+        full = self._full(key_expr)
+        self._check_open("subscriber")
+        prefix, guard, put_kind = self._prefix, self._guard, self._z.SampleKind.PUT
+
+        def on_sample(sample: Any) -> None:
+            key = key_expr
+            try:
+                if sample.kind != put_kind:
+                    return
+                key = strip_prefix(prefix, str(sample.key_expr))
+                callback(key, sample.payload.to_bytes())
+            except BaseException as exc:  # noqa: BLE001 - never into Zenoh
+                guard.record("subscriber", key, exc)
+
+        sub = self._session.declare_subscriber(full, self._callback(on_sample))
+        return self._register(sub, "subscriber", key_expr)
+
+    def queryable(self, key_expr: str, handler: QueryHandler) -> _Handle:
+        """Answer ``get`` on ``key_expr`` with ``handler(key, payload)``; a
+        ``bytes`` result is replied on the query's own key, ``None`` means no
+        reply.  Exceptions are contained (the query then gets no reply)."""
+        full = self._full(key_expr)
+        self._check_open("queryable")
+        prefix, guard, express = self._prefix, self._guard, self._express
+
+        def on_query(query: Any) -> None:
+            key = key_expr
+            try:
+                query_key = query.key_expr
+                key = strip_prefix(prefix, str(query_key))
+                zpayload = query.payload
+                payload = zpayload.to_bytes() if zpayload is not None else b""
+                reply = handler(key, payload)
+                if reply is not None:
+                    if not isinstance(reply, (bytes, bytearray, memoryview)):
+                        raise TypeError(f"query handler returned {type(reply).__name__}, "
+                                        "expected bytes or None")
+                    query.reply(query_key, bytes(reply), express=express)
+            except BaseException as exc:  # noqa: BLE001 - never into Zenoh
+                guard.record("queryable", key, exc)
+            finally:
+                try:
+                    query.drop()  # finalise now, so the querier need not time out
+                except Exception:  # noqa: BLE001
+                    pass
+
+        qbl = self._session.declare_queryable(full, self._callback(on_query))
+        return self._register(qbl, "queryable", key_expr)
+
+    def get(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> list[bytes]:
+        """Query ``key`` and return every reply payload (all matching
+        queryables, no consolidation).  Returns when every queryable has
+        answered, or after ``timeout_s`` with what arrived; ``[]`` once closed.
+
+        :param timeout_s: deadline for the replies, s.
+        """
+        full = self._full(key)
+        if self._closed:
+            return []
+        z = self._z
+        try:
+            replies = self._session.get(
+                full, payload=bytes(payload) if payload else None,
+                target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
+                congestion_control=z.CongestionControl.BLOCK, express=self._express,
+                timeout=timeout_s)
+            out = []
+            for reply in replies:
+                sample = reply.ok
+                if sample is not None:
+                    out.append(sample.payload.to_bytes())
+                else:
+                    logger.debug("%r: error reply on %r: %r", self, key,
+                                 reply.err.payload.to_bytes())
+            return out
+        except Exception:
+            if self._closed:
+                return []
+            raise
+
+    def liveliness_token(self, key: str) -> _Handle:
+        """Declare presence on ``key`` until the token or the session closes
+        (or the process dies: then it vanishes within milliseconds)."""
+        full = self._full(key)
+        self._check_open("liveliness token")
+        token = self._session.liveliness().declare_token(full)
+        return self._register(token, "token", key)
+
+    def watch_liveliness(self, key_expr: str, callback: LivelinessCallback,
+                         history: bool = True) -> _Handle:
+        """Call ``callback(key, alive)`` when tokens on ``key_expr`` appear or
+        vanish (aggregated per key); with ``history`` the keys alive now are
+        reported first (asynchronously, like any other change)."""
+        full = self._full(key_expr)
+        self._check_open("liveliness watcher")
+        prefix, guard, put_kind = self._prefix, self._guard, self._z.SampleKind.PUT
+
+        def on_change(sample: Any) -> None:
+            key = key_expr
+            try:
+                key = strip_prefix(prefix, str(sample.key_expr))
+                callback(key, sample.kind == put_kind)
+            except BaseException as exc:  # noqa: BLE001 - never into Zenoh
+                guard.record("liveliness", key, exc)
+
+        sub = self._session.liveliness().declare_subscriber(
+            full, self._callback(on_change), history=history)
+        return self._register(sub, "liveliness watcher", key_expr)
+
+    # ---- closing ----------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclare every subscriber, watcher, queryable, token and publisher
+        this transport declared, then close the session.
+
+        Idempotent, never raises, bounded by ``close_timeout_s`` (the work is
+        done on a helper thread; if it overruns, a warning is logged and the
+        process may exit regardless).  Safe from atexit, from a signal
+        handler and from inside a callback.
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        try:
+            atexit.unregister(self.close)
+        except Exception:  # noqa: BLE001
+            pass
+        try:
+            worker = threading.Thread(target=self._teardown, daemon=True,
+                                      name=f"zenoh-close-{self.run}")
+            worker.start()
+        except RuntimeError:  # no new threads (interpreter shutting down)
+            self._teardown()
+            return
+        worker.join(self._close_timeout_s)
+        if worker.is_alive():
+            logger.warning("%r: close did not finish within %.1f s; abandoning it",
+                           self, self._close_timeout_s)
+
+    def _teardown(self) -> None:
+        """Undeclare listeners first, then tokens, publishers; close session.
+
+        Reads the registries without taking the lock (the thread that called
+        close() may hold it, e.g. when close runs in a signal handler).
+        """
+        handles = list(self._handles.values())
+        handles.sort(key=lambda h: h.kind == "token")  # tokens last
+        for handle in handles:
+            handle.close()
+        for pub in list(self._publishers.values()):
+            try:
+                pub.undeclare()
+            except Exception as exc:  # noqa: BLE001
+                logger.debug("undeclare publisher: %r", exc)
+        self._publishers.clear()
+        try:
+            self._session.close()
+        except Exception as exc:  # noqa: BLE001
+            logger.debug("%r: session close: %r", self, exc)
+        logger.debug("%r: closed", self)
+
+    def __enter__(self) -> "ZenohTransport":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
