@@ -121,10 +121,9 @@ class CbfQp:
     """
 
     SETTINGS = dict(
-        verbose=False, polishing=True, warm_starting=True,
-        eps_abs=1e-10, eps_rel=1e-10, max_iter=20000,
+        verbose=False, polishing=False, warm_starting=True,
+        eps_abs=1e-8, eps_rel=1e-8, max_iter=20000,
         adaptive_rho=True, adaptive_rho_interval=25,  # fixed interval: deterministic
-        polish_refine_iter=5,
     )
 
     def __init__(self, dim: int, deg: int, u_max: float):
@@ -175,4 +174,39 @@ class CbfQp:
         if info.status_val != ext.OSQP_SOLVED or not np.all(np.isfinite(x)):
             self.stats.fallbacks += 1
             return np.zeros(n)
-        return x
+        y = np.array(self._solver.solution.y, dtype=np.float64)
+        return refine_active_set(u_bar, rows, bounds, self.u_max, x, y)
+
+
+def refine_active_set(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u_max: float,
+                      x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Polish OSQP's answer: solve the KKT system on its active set exactly.
+
+    OSQP's own polishing prints to stdout from C when it finds no active set,
+    so we do the equivalent here: with the constraints that OSQP's duals ``y``
+    mark active held as equalities, u = ū − Aᵀ(AAᵀ)⁻¹(Aū − b).  The result
+    is kept only if it is feasible and its multipliers are non-negative;
+    otherwise OSQP's ``x`` stands.
+    """
+    n = len(u_bar)
+    a_full = np.vstack([rows, np.eye(n), -np.eye(n)])
+    b_full = np.concatenate([bounds, np.full(n, u_max), np.full(n, u_max)])
+    deg = len(rows)
+    dual = np.concatenate([y[:deg], np.maximum(y[deg:], 0.0), np.maximum(-y[deg:], 0.0)])
+    scale = max(1.0, float(np.abs(dual).max()))
+    act = np.flatnonzero(dual > 1e-7 * scale)
+    if len(act) == 0:
+        cand = u_bar.copy()
+        lam = np.zeros(0)
+    else:
+        a = a_full[act]
+        b = b_full[act]
+        try:
+            lam = np.linalg.solve(a @ a.T, a @ u_bar - b)
+        except np.linalg.LinAlgError:
+            return x
+        cand = u_bar - a.T @ lam
+    slack = a_full @ cand - b_full
+    if np.all(lam >= -1e-12) and np.all(slack <= FEAS_TOL * np.maximum(1.0, np.abs(b_full))):
+        return cand
+    return x

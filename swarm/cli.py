@@ -1,0 +1,177 @@
+"""The ``swarm`` command line.
+
+Sub-commands register themselves on one argparse parser; heavy modules are
+imported inside the handlers so ``swarm agent`` starts fast and never loads
+rerun, matplotlib or scipy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import warnings
+from pathlib import Path
+
+from swarm.scenario import ScenarioError
+
+
+def _add_scenario_args(p: argparse.ArgumentParser, optional: bool = False) -> None:
+    if optional:
+        p.add_argument("scenario", nargs="?", default="paper-complete",
+                       help="built-in scenario name or TOML path (default: paper-complete)")
+    else:
+        p.add_argument("scenario", help="built-in scenario name or TOML path")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key (repeatable), e.g. --set alpha=0.05 --set trigger=periodic")
+
+
+def _load(args):
+    from swarm import scenario
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", scenario.ScenarioWarning)
+        sc = scenario.load(args.scenario, args.sets)
+    for w in caught:
+        if issubclass(w.category, scenario.ScenarioWarning):
+            print(f"warning: {w.message}", file=sys.stderr)
+    return sc
+
+
+def cmd_scenarios(args) -> int:
+    from swarm import scenario
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows = []
+        for name in scenario.builtin_names():
+            sc = scenario.load(name)
+            rows.append((name, sc.n, sc.dim, sc.plant, sc.ticks, sc.description))
+    w = max(len(r[0]) for r in rows)
+    print(f"{'name':<{w}}  {'N':>4}  D  {'plant':<17} {'ticks':>6}  description")
+    for name, n, d, pl, k, desc in rows:
+        print(f"{name:<{w}}  {n:>4}  {d}  {pl:<17} {k:>6}  {desc}")
+    return 0
+
+
+def cmd_validate(args) -> int:
+    sc = _load(args)
+    print(f"{args.scenario}: valid — {sc.n} agents, {len(sc.edges)} edges, {sc.plant} in R^{sc.dim}, "
+          f"{sc.ticks} ticks of {sc.dt} s, trigger {sc.trigger}"
+          + (f" (Ts = {sc.Ts} s)" if sc.trigger == "periodic" else "")
+          + (f", {len(sc.warnings)} warning(s)" if sc.warnings else ""))
+    return 0
+
+
+def print_summary(s: dict, out: Path | None = None) -> None:
+    """The summary table a user sees after a run."""
+    v = s["violations"]["totals"]
+    lines = [
+        f"scenario {s['scenario']} ({s['mode']}{'' if s['complete'] else ', INCOMPLETE'}): "
+        f"N = {s['N']}, {s['ticks']} ticks of {s['dt']} s, {s['wall_s']:.2f} s wall",
+        f"  tau1 = {s['tau1']:.1f}   tau2 = {s['tau2']:.1f}   tau = {s['tau']:.1f}   (averages over agents)",
+        f"  F(T) = {s['F_T']:.4f}   J_F = {s['J_F']:.3f}   min distance = {s['min_distance']:.4f} m",
+        f"  violations: outside arena {v['boundary']} robot-ticks ({v['robots_outside_arena']} robots), "
+        f"collisions {v['collision']}, actuator saturation {v['actuator']} ({v['robots_saturated']} robots)",
+        f"  QP solves {s['qp']['solves']}, fallbacks {s['qp']['fallbacks']}",
+    ]
+    if "realtime" in s:
+        rt = s["realtime"]
+        lines.append(f"  realtime: world {rt.get('world_rate_hz', float('nan')):.1f} Hz, agent period jitter "
+                     f"p50 {rt.get('agent_jitter_ms_p50', float('nan')):.2f} ms, p99 {rt.get('agent_jitter_ms_p99', float('nan')):.2f} ms")
+    if "messages" in s and s["messages"].get("rejected"):
+        lines.append(f"  rejected messages: {s['messages']['rejected']}")
+    if out is not None:
+        lines.append(f"  written to {out}")
+    print("\n".join(lines))
+
+
+def _recording(run_dir: Path) -> None:
+    try:
+        from viz.rerun_log import log_run
+    except ImportError as exc:  # pragma: no cover - viz is part of the distribution
+        print(f"warning: no Rerun recording ({exc})", file=sys.stderr)
+        return
+    try:
+        log_run(run_dir)
+    except Exception as exc:
+        print(f"warning: writing recording.rrd failed: {exc}", file=sys.stderr)
+
+
+def cmd_simulate(args) -> int:
+    from swarm import reference
+    from swarm.progress import Progress
+    sc = _load(args)
+    out = Path(args.out)
+    with Progress(sc.ticks, f"simulate {sc.name}") as bar:
+        s = reference.simulate(sc, out, progress=lambda k, K: bar.advance() if k % 10 == 0 or k == K else None)
+    s.pop("_arrays", None)
+    if not args.no_recording:
+        _recording(out)
+    print_summary(s, out)
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from swarm.reproduce import reproduce
+    reproduce(args.which, args.out, workers=args.workers, extra_sets=args.sets)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="swarm", description=__doc__.splitlines()[0] if __doc__ else None)
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("scenarios", help="list the built-in scenarios")
+    p.set_defaults(func=cmd_scenarios)
+
+    p = sub.add_parser("validate", help="check a scenario file (or built-in name)")
+    _add_scenario_args(p)
+    p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("simulate", help="run the single-process reference simulator")
+    _add_scenario_args(p)
+    p.add_argument("--out", required=True, help="run directory for summary.json, trajectory.npz, recording.rrd")
+    p.add_argument("--no-recording", action="store_true", help="skip writing recording.rrd")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("reproduce", help="recreate the paper's tables and figures")
+    p.add_argument("which", choices=["table1", "table2", "sphere", "all"])
+    p.add_argument("--out", default="runs/reproduce", help="output directory (default runs/reproduce)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override applied to every configuration")
+    p.set_defaults(func=cmd_reproduce)
+
+    for modname in ("swarm.emulate_cli", "swarm.bench", "swarm.robustness", "viz.cli", "swarm.deploy.cli"):
+        try:
+            mod = __import__(modname, fromlist=["register"])
+        except ImportError as exc:
+            if getattr(exc, "name", None) in (modname, modname.rsplit(".", 1)[0]):
+                continue
+            raise
+        reg = getattr(mod, "register", None)
+        if reg is not None:
+            reg(sub)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not getattr(args, "func", None):
+        ap.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

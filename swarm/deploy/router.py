@@ -1,0 +1,171 @@
+"""A standalone Zenoh router for containers and several hosts.
+
+``run_router(["tcp/0.0.0.0:7447"])`` opens a Python Zenoh session in router
+mode listening on the endpoints and blocks until SIGINT/SIGTERM (or a
+``stop_event``), then closes the session.  With ``secure_dir`` (the
+``router/`` folder written by :mod:`swarm.deploy.keys`) it requires
+user/password authentication and enforces the run's access control.
+
+The configs come from ``swarm/deploy/configs/*.json5``, which also work with
+``zenohd -c`` where that binary is installed.  Run as a module for a router
+without the main CLI: ``python -m swarm.deploy.router --listen tcp/0.0.0.0:7447``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import signal
+import threading
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+#: Protocols an endpoint may name (those built into eclipse-zenoh 1.10).
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+_HOSTPORT = re.compile(r"^(?:\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})$")
+
+
+def check_endpoint(endpoint: str) -> str:
+    """Return ``endpoint`` if it looks like ``proto/host:port``; else raise ValueError.
+
+    Metadata (``?…``) and link config (``#…``) suffixes are allowed; a
+    ``unixsock-stream/PATH`` endpoint takes a path instead of host:port.
+    """
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise ValueError(f"bad endpoint {endpoint!r}: expected 'proto/host:port', e.g. "
+                         "'tcp/0.0.0.0:7447'")
+    proto, _, rest = endpoint.partition("/")
+    if proto not in PROTOCOLS:
+        raise ValueError(f"bad endpoint {endpoint!r}: unknown protocol {proto!r} "
+                         f"(one of {', '.join(PROTOCOLS)})")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if proto == "unixsock-stream":
+        if not address:
+            raise ValueError(f"bad endpoint {endpoint!r}: missing socket path")
+        return endpoint
+    m = _HOSTPORT.match(address)
+    if not m or not 0 <= int(m.group(1)) <= 65535:
+        raise ValueError(f"bad endpoint {endpoint!r}: expected host:port after "
+                         f"'{proto}/', with a port 0..65535")
+    return endpoint
+
+
+def config_text(name: str) -> str:
+    """The text of a packaged config file, e.g. ``config_text("router.json5")``."""
+    return resources.files("swarm.deploy").joinpath("configs", name).read_text("utf-8")
+
+
+def config_path(name: str) -> Path:
+    """Filesystem path of a packaged config file (for ``zenohd -c``)."""
+    return Path(str(resources.files("swarm.deploy").joinpath("configs", name)))
+
+
+def router_zenoh_config(listen: list[str], *, secure_dir: Path | None = None,
+                        run: str | None = None, n_agents: int | None = None):
+    """Build the :class:`zenoh.Config` of a router (see :func:`run_router`)."""
+    import zenoh
+
+    from swarm.deploy import acl, keys
+
+    if not listen:
+        raise ValueError("a router needs at least one --listen endpoint")
+    endpoints = [check_endpoint(ep) for ep in listen]
+    if secure_dir is None and (run is not None or n_agents is not None):
+        raise ValueError("run/n_agents only make sense with secure_dir: access control "
+                         "names usernames, which need user/password authentication")
+    cfg = zenoh.Config.from_json5(config_text("router.json5"))
+    cfg.insert_json5("listen/endpoints", json.dumps(endpoints))
+    if secure_dir is not None:
+        sdir = Path(secure_dir)
+        dictionary = sdir / keys.DICTIONARY_FILE
+        access = _access_control(sdir, run, n_agents)
+        cfg.insert_json5("transport/auth", json.dumps(acl.auth_config(dictionary)))
+        cfg.insert_json5("access_control", json.dumps(access))
+        log.info("secure router: %d users, %d ACL rules",
+                 len(keys.read_dictionary(dictionary)), len(access["rules"]))
+    return cfg
+
+
+def _access_control(sdir: Path, run: str | None, n_agents: int | None) -> dict[str, Any]:
+    """ACL from ``run``/``n_agents`` when both are given, else ``sdir/acl.json``."""
+    from swarm.deploy import acl, keys
+
+    if (run is None) != (n_agents is None):
+        raise ValueError(f"give both run and n_agents or neither (run={run!r}, "
+                         f"n_agents={n_agents!r})")
+    if run is not None:
+        return acl.acl_config(run, n_agents)  # type: ignore[arg-type]
+    path = sdir / keys.ACL_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"no {keys.ACL_FILE} in secure dir {sdir}; run "
+                                "`swarm keys` or pass run and n_agents")
+    return json.loads(path.read_text("utf-8"))
+
+
+def run_router(listen: list[str], *, secure_dir: Path | None = None, run: str | None = None,
+               n_agents: int | None = None, stop_event: threading.Event | None = None) -> None:
+    """Run a Zenoh router on ``listen`` until SIGINT/SIGTERM or ``stop_event`` is set.
+
+    ``secure_dir``: a ``router/`` folder from ``swarm keys`` (``users.txt``
+    and ``acl.json``); ``run`` and ``n_agents`` regenerate the ACL instead of
+    reading ``acl.json``.  Signal handlers are installed only when called
+    from the main thread, and restored on return.
+    """
+    import zenoh
+
+    cfg = router_zenoh_config(listen, secure_dir=secure_dir, run=run, n_agents=n_agents)
+    stop = stop_event if stop_event is not None else threading.Event()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda signum, _frame: stop.set())
+    try:
+        session = zenoh.open(cfg)
+        try:
+            log.info("router %s listening on %s", session.zid(), ", ".join(listen))
+            while not stop.wait(0.5):
+                pass
+            log.info("router stopping")
+        finally:
+            session.close()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``swarm router`` flags."""
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="endpoint to listen on, repeatable (default tcp/0.0.0.0:7447)")
+    parser.add_argument("--secure-dir", type=Path, metavar="DIR",
+                        help="router/ folder from `swarm keys`: require passwords, enforce ACL")
+    parser.add_argument("--run", help="regenerate the ACL for this run (with --agents)")
+    parser.add_argument("--agents", type=int, metavar="N",
+                        help="regenerate the ACL for N agents (with --run)")
+
+
+def main_from_args(args: argparse.Namespace) -> int:
+    """Run the router from parsed ``swarm router`` arguments."""
+    run_router(args.listen or ["tcp/0.0.0.0:7447"], secure_dir=args.secure_dir,
+               run=args.run, n_agents=args.agents)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m swarm.deploy.router``."""
+    parser = argparse.ArgumentParser(prog="swarm router", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    parser.add_argument("--log-level", default="INFO")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return main_from_args(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

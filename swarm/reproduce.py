@@ -1,0 +1,241 @@
+"""``swarm reproduce``: the paper's Tables I and II and its 200-agent test.
+
+Each configuration is a built-in scenario plus ``--set`` overrides, run by the
+reference simulator (in parallel worker processes, one per core).  The result
+files hold, per row, the measured figures and a ``paper`` object with the
+paper's; the printed tables show both and the relative difference.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+import warnings
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from swarm.progress import Progress
+
+# Table I (Robotarium, 6 robots; T = 50 s = 1520 ticks).  PT with Ts = dt
+# reports τ¹ + τ² = 1520 as one merged figure.
+TABLE1 = [
+    ("complete-et", "paper-complete", [], {"tau1": 313, "tau2": 4, "F_T": 0.0727, "J_F": 13.17}),
+    ("complete-pt-0.033", "paper-complete", ["trigger=periodic", "Ts=0.033"],
+     {"tau": 1520, "F_T": 0.0819, "J_F": 14.20}),
+    ("complete-pt-0.33", "paper-complete", ["trigger=periodic", "Ts=0.33"],
+     {"tau1": 152, "tau2": 7, "F_T": 0.0810, "J_F": 14.02}),
+    ("cycle-et", "paper-cycle", [], {"tau1": 380, "tau2": 0, "F_T": 0.1036, "J_F": 11.15}),
+    ("cycle-pt-0.033", "paper-cycle", ["trigger=periodic", "Ts=0.033"],
+     {"tau": 1520, "F_T": 0.1093, "J_F": 11.62}),
+    ("cycle-pt-0.33", "paper-cycle", ["trigger=periodic", "Ts=0.33"],
+     {"tau1": 152, "tau2": 0, "F_T": 0.1087, "J_F": 11.53}),
+]
+
+# Table II (cycle graph, T = 100 s = 3040 ticks, δ_min = 0.15): F(T) / τ.
+TABLE2_SIGMAS = [0.01, 0.1, 0.5, 0.9, 0.99]
+TABLE2_ALPHAS = [0.01, 0.05, 0.1]
+TABLE2_PAPER = {
+    0.01: [(0.2062, 1345), (0.0582, 1962), (0.0269, 2234)],
+    0.1: [(0.2052, 706), (0.0579, 1094), (0.0267, 1271)],
+    0.5: [(0.2010, 593), (0.0564, 869), (0.0260, 974)],
+    0.9: [(0.1972, 573), (0.0551, 829), (0.0253, 923)],
+    0.99: [(0.1966, 537), (0.0548, 822), (0.0252, 918)],
+}
+#: The paper prints α = 0.1 in italics: an agent's velocity exceeded the actuator limits.
+TABLE2_ITALIC_ALPHAS = (0.1,)
+
+SPHERE = [
+    ("et", "paper-sphere-200", [], {"tau1": 354, "tau2": 2}),
+    ("pt-0.05", "paper-sphere-200", ["trigger=periodic", "Ts=0.05"], {"tau": 500}),
+    ("pt-0.5", "paper-sphere-200", ["trigger=periodic", "Ts=0.5"], {"tau": 54}),
+    ("pt-1", "paper-sphere-200", ["trigger=periodic", "Ts=1.0"], {"tau": 34}),
+]
+
+WHICH = ("table1", "table2", "sphere")
+_KEEP_ARRAYS = ("t", "p", "u_bar", "e_norm", "triggered", "cbf_event", "F", "edges")
+
+
+def table2_configs() -> list[tuple[str, str, list[str], dict]]:
+    out = []
+    for s in TABLE2_SIGMAS:
+        for a, (f, tau) in zip(TABLE2_ALPHAS, TABLE2_PAPER[s]):
+            out.append((f"sigma={s},alpha={a}", "paper-cycle",
+                        [f"sigma={s}", f"alpha={a}", "ticks=3040", "delta_min=0.15"],
+                        {"F_T": f, "tau": tau, "actuator_exceeded": a in TABLE2_ITALIC_ALPHAS}))
+    return out
+
+
+def configs(which: str) -> list[tuple[str, str, list[str], dict]]:
+    if which == "table1":
+        return TABLE1
+    if which == "table2":
+        return table2_configs()
+    if which == "sphere":
+        return SPHERE
+    raise ValueError(f"unknown table {which!r}; choose from {', '.join(WHICH + ('all',))}")
+
+
+def _run_one(job: tuple[str, str, str, list[str], list[str]]) -> dict[str, Any]:
+    """Worker: run one configuration with the reference simulator."""
+    table, config, scen, sets, extra = job
+    from swarm import reference, scenario
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sc = scenario.load(scen, list(sets) + list(extra))
+    s = reference.simulate(sc)
+    arrays = s.pop("_arrays")
+    keep = {k: arrays[k] for k in _KEEP_ARRAYS}
+    return {"table": table, "config": config, "summary": s, "arrays": keep}
+
+
+def _rel(ours: float, paper: float) -> float | None:
+    if paper is None or ours is None or (isinstance(paper, float) and math.isnan(paper)):
+        return None
+    if paper == 0:
+        return 0.0 if ours == 0 else None
+    return (ours - paper) / abs(paper)
+
+
+def make_row(table: str, config: str, summary: dict, paper: dict) -> dict[str, Any]:
+    row: dict[str, Any] = {}
+    if table == "table2":
+        sigma, alpha = (float(x.split("=")[1]) for x in config.split(","))
+        row.update(sigma=sigma, alpha=alpha)
+    else:
+        row["config"] = config
+    for k in ("tau1", "tau2", "tau", "F_T", "J_F", "min_distance"):
+        row[k] = summary[k]
+    row["violations"] = summary["violations"]["totals"]
+    row["qp"] = summary["qp"]
+    row["paper"] = dict(paper)
+    row["rel_diff"] = {k: _rel(row[k], v) for k, v in paper.items() if k in row and isinstance(v, (int, float))
+                       and not isinstance(v, bool)}
+    return row
+
+
+def _fmt(v: Any, nd: int = 4) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}" if abs(v) < 100 else f"{v:.1f}"
+    return str(v)
+
+
+def format_table(table: str, rows: list[dict]) -> str:
+    """Human-readable comparison: ours (paper, relative difference)."""
+    keys = ["tau1", "tau2", "tau", "F_T", "J_F"] if table != "table2" else ["F_T", "tau"]
+    name = {"table1": "Table I — topology (Robotarium, 6 unicycles)",
+            "table2": "Table II — F(T) and τ against σ and α (cycle graph, T = 100 s)",
+            "sphere": "200 agents in 3-D (Fig. 7)"}[table]
+    head = ["config"] + keys
+    lines = [name, "  ".join(f"{h:>26}" if i else f"{h:<22}" for i, h in enumerate(head))]
+    for r in rows:
+        label = r.get("config") or f"σ={r['sigma']} α={r['alpha']}"
+        if table == "table2" and r["paper"].get("actuator_exceeded"):
+            label += " *"
+        cells = [f"{label:<22}"]
+        for k in keys:
+            ours = r[k]
+            p = r["paper"].get(k)
+            rel = r["rel_diff"].get(k)
+            nd = 1 if k.startswith("tau") else 4 if k == "F_T" else 2
+            cell = _fmt(ours, nd) + (f" ({_fmt(p, nd if isinstance(p, float) else 0)}, {rel * 100:+.1f}%)"
+                                      if p is not None and rel is not None else "")
+            cells.append(f"{cell:>26}")
+        lines.append("  ".join(cells))
+    if table == "table2":
+        lines.append("* the paper prints these in italics: an agent exceeded the actuator limits; "
+                     "our actuator tallies: " + ", ".join(
+                         f"α={r['alpha']}: {r['violations']['robots_saturated']} robots"
+                         for r in rows if r["sigma"] == 0.9))
+    if table == "table1":
+        lines.append("Columns: ours (paper, relative difference).  PT with Ts = dt: the paper merges τ¹ + τ² = 1520.")
+    return "\n".join(lines)
+
+
+def _figures(which: str, results: list[dict], rows: list[dict], out: Path) -> list[Path]:
+    from viz import figures as vf
+    made = []
+    by = {r["config"]: r for r in results}
+    try:
+        if which == "table1":
+            for cfg in ("cycle-et", "complete-et"):
+                traj = by[cfg]["arrays"]
+                g = cfg.split("-")[0]
+                made.append(vf.fig_trajectories(traj, out / f"fig3_{g}_trajectories.png",
+                                                f"{g} graph, ET: trajectories to t = 50 s", arena=True))
+                made.append(vf.fig_inputs_errors(traj, out / f"fig4_{g}_inputs_errors.png",
+                                                 f"{g} graph, ET: ‖ū_i‖ and ‖e_i‖"))
+            made.append(vf.fig_table_comparison(rows, out / "table1_comparison.png", "Table I: ours vs paper"))
+        elif which == "table2":
+            made.append(vf.fig_table_comparison(rows, out / "table2_comparison.png", "Table II: ours vs paper",
+                                                metrics=("tau", "F_T")))
+        else:
+            made.append(vf.fig_sphere(by["et"]["arrays"], out / "fig6_sphere.png",
+                                      "200 agents: initial and final positions (ET)"))
+            curves = {}
+            for cfg, label in (("et", "ET"), ("pt-0.05", "PT Ts=0.05"), ("pt-0.5", "PT Ts=0.5"), ("pt-1", "PT Ts=1")):
+                a = by[cfg]["arrays"]
+                curves[label] = (a["t"], a["F"], by[cfg]["summary"]["tau"])
+            made.append(vf.fig_formation_error(curves, out / "fig7_sphere_F.png",
+                                               "200 agents: average formation error F(t)"))
+            made.append(vf.fig_table_comparison(rows, out / "sphere_comparison.png", "200 agents: ours vs paper",
+                                                metrics=("tau",)))
+    except Exception as exc:  # figures never cost the tables
+        warnings.warn(f"figures for {which} failed: {exc}")
+    return made
+
+
+def reproduce(which: str, out_dir: str | Path, *, workers: int | None = None,
+              extra_sets: list[str] = (), show: bool = True) -> dict[str, list[dict]]:
+    """Run ``which`` ("table1", "table2", "sphere" or "all"); write JSON and PNGs to ``out_dir``."""
+    tables = WHICH if which == "all" else (which,)
+    for t in tables:
+        configs(t)  # validates names
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(t, cfg, scen, sets, list(extra_sets)) for t in tables for cfg, scen, sets, _ in configs(t)]
+    # The long runs first keeps both cores busy to the end.
+    jobs.sort(key=lambda j: (j[2] != "paper-sphere-200", "ticks=3040" not in j[3]))
+    workers = workers or min(len(jobs), os.cpu_count() or 1)
+    results: dict[str, list[dict]] = {t: [] for t in tables}
+    t0 = time.perf_counter()
+    ctx = mp.get_context("spawn")
+    with Progress(len(jobs), f"reproduce {which}") as bar:
+        if workers <= 1:
+            for job in jobs:
+                r = _run_one(job)
+                results[r["table"]].append(r)
+                bar.advance(note=f"{r['table']}:{r['config']}")
+        else:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                futs = [pool.submit(_run_one, j) for j in jobs]
+                try:
+                    for f in as_completed(futs):
+                        r = f.result()
+                        results[r["table"]].append(r)
+                        bar.advance(note=f"{r['table']}:{r['config']}")
+                except BaseException:
+                    for f in futs:
+                        f.cancel()
+                    raise
+    rows_by_table: dict[str, list[dict]] = {}
+    for t in tables:
+        order = [c[0] for c in configs(t)]
+        res = sorted(results[t], key=lambda r: order.index(r["config"]))
+        paper = {c[0]: c[3] for c in configs(t)}
+        rows = [make_row(t, r["config"], r["summary"], paper[r["config"]]) for r in res]
+        rows_by_table[t] = rows
+        (out / f"{t}.json").write_text(json.dumps(rows, indent=2) + "\n")
+        figs = _figures(t, res, rows, out)
+        if show:
+            print(format_table(t, rows))
+            print("figures: " + ", ".join(str(p) for p in figs))
+            print()
+    if show:
+        print(f"reproduce {which}: {len(jobs)} runs in {time.perf_counter() - t0:.1f} s → {out}")
+    return rows_by_table

@@ -1,0 +1,497 @@
+"""Fault injection as a Transport that wraps a Transport.
+
+:class:`FaultyTransport` applies a :class:`~swarm.faults.FaultPlan` on the
+*receiving* side (a per-link fault needs the receiver, and on pub/sub only the
+receiver knows it is one): every sample its subscriptions get on a faulted
+channel is passed through :func:`~swarm.faults.decide` and delivered, dropped,
+duplicated or held.  The controller holds it like any other Transport and
+never knows.
+
+Usage::
+
+    counters = FaultCounters()
+    tx = FaultyTransport(inner, plan, me=3, clock=lambda: tick, counters=counters,
+                         channel_of=default_channel_of, seq_of=my_seq_of)
+    tx.subscribe("event/*", on_event)
+    ...
+    tx.release_due(tick)       # lockstep: once per tick, see below
+    summary["faults"] = counters.to_dict()
+
+Parameters of :class:`FaultyTransport`
+--------------------------------------
+``inner``
+    any :class:`~swarm.transport.base.Transport`.
+``plan``
+    the fault plan.
+``me``
+    this process as a link endpoint: an agent id, or ``"world"``
+    (:data:`~swarm.faults.WORLD`).
+``clock() -> int``
+    the current tick; used as the sent tick of a message when ``tick_of`` is
+    not given or returns ``None``, and as seq and tick of a sensing query.
+``counters``
+    a :class:`FaultCounters` the transport adds to (may be shared).
+``channel_of(key) -> (channel, sender) | None``
+    which channel a run-relative key is on and who sent it; ``None`` means
+    "not subject to faults" (passed through, not counted).
+    :func:`default_channel_of` maps ``event/<i>`` -> ("event", i),
+    ``cmd/<i>`` -> ("cmd", i), ``sense/<i>`` -> ("sense", WORLD).
+``seq_of(payload) -> int | None``
+    the message's seq (event seq; k for a command).  ``None`` or an exception
+    means the payload cannot be keyed: it is *rejected* (not delivered,
+    counted, logged), as the wire protocol asks of undecodable payloads.
+``tick_of(payload) -> int | None`` (keyword, optional)
+    the tick the message was sent (its k), for fault windows; default
+    ``clock()``.  Give it so a window edge never depends on arrival time.
+``realtime`` (keyword)
+    False (lockstep): holds are ``Decision.delay_ticks`` and are released by
+    :meth:`FaultyTransport.release_due`.  True: holds are
+    ``Decision.delay_ms`` and are released by a timer thread that
+    :meth:`FaultyTransport.close` stops.
+``fault_log_size`` (keyword)
+    bound of the in-memory fault log (0 disables it).
+
+Semantics
+---------
+* A sample from this process to itself (sender == me) is never faulted.
+* Lockstep: a message due at tick k is delivered by ``release_due(k)``, in
+  the caller's thread, ordered by (due tick, sent tick, sender, seq), so the
+  order is independent of network scheduling.  Call ``release_due(k)`` in
+  tick k *after* the fresh (undelayed) messages of tick k have arrived and
+  before using them: held messages then always come after fresh ones, which
+  is what makes a reordered event arrive after the sender's later event.
+* Duplicates are delivered back to back with the original (same hold).
+* ``get`` on the sense channel: drop -> ``[]``; lockstep delay d -> the
+  replies of the query made d ticks earlier on the same key (``[]`` and
+  counted as dropped if there was none); realtime delay -> the fresh replies
+  handed over ``delay_ms`` later.
+* Held messages of a closed subscription, and all held messages at
+  ``close()``, are discarded (counted).
+
+Counters and their identities
+-----------------------------
+Per channel (``event``, ``sense``, ``cmd``) :class:`FaultCounters` counts
+
+==========  ================================================================
+published   messages this process ``put`` on the channel (sender side)
+received    samples (sense: queries) that reached the fault layer here
+rejected    received but not keyable (``seq_of`` gave ``None`` or raised)
+dropped     removed by a partition or drop fault (sense: also no old reply)
+delayed     held before delivery (any reason, reorder included)
+reordered   held because a reorder fault fired (a subset of delayed)
+pending     held now, not yet delivered (a gauge; merges as a sum)
+discarded   held but thrown away (subscription or transport closed)
+delivered   callback invocations, extra copies included
+duplicated  extra copies delivered (a subset of delivered)
+==========  ================================================================
+
+and at every moment, per process and after :meth:`FaultCounters.merge`::
+
+    received   == rejected + dropped + pending + discarded + (delivered - duplicated)
+    reordered  <= delayed
+    duplicated <= delivered
+
+(:meth:`FaultCounters.violations` checks them).  Across processes on a
+lossless network, ``Σ received == fan-out × Σ published`` per channel, where
+fan-out counts the *other* wrapped subscribers of a key.
+
+Every injected fault is logged at DEBUG with (channel, sender, receiver, seq,
+action) and kept in a bounded in-memory log (:meth:`FaultyTransport.fault_log`,
+:meth:`FaultyTransport.drain_fault_log`) for the world to show in Rerun.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import threading
+import time
+from collections import deque
+from typing import Any, Callable, Mapping
+
+from swarm.faults import CHANNELS, WORLD, Decision, FaultPlan, decide
+from swarm.transport.base import (Closeable, LivelinessCallback, QueryHandler, SampleCallback,
+                                  Transport)
+
+__all__ = ["FaultCounters", "FaultyTransport", "default_channel_of", "COUNTER_NAMES"]
+
+log = logging.getLogger(__name__)
+
+COUNTER_NAMES = ("published", "received", "rejected", "dropped", "delayed", "reordered",
+                 "pending", "discarded", "delivered", "duplicated")
+
+ChannelOf = Callable[[str], "tuple[str, int] | None"]
+
+
+def default_channel_of(key: str) -> tuple[str, int] | None:
+    """Channel and sender of a run-relative key: ``event/<i>`` -> ("event",
+    i), ``cmd/<i>`` -> ("cmd", i), ``sense/<i>`` -> ("sense", WORLD); any
+    other key -> ``None`` (not faulted)."""
+    parts = key.split("/")
+    if len(parts) != 2 or not parts[1].isdigit():
+        return None
+    name, ident = parts[0], int(parts[1])
+    if name in ("event", "cmd"):
+        return name, ident
+    if name == "sense":
+        return "sense", WORLD
+    return None
+
+
+class FaultCounters:
+    """Thread-safe per-channel fault counters (names in :data:`COUNTER_NAMES`)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._c: dict[str, dict[str, int]] = {ch: dict.fromkeys(COUNTER_NAMES, 0) for ch in CHANNELS}
+
+    def add(self, channel: str, name: str, n: int = 1) -> None:
+        """Add ``n`` to counter ``name`` of ``channel``."""
+        with self._lock:
+            self._c[channel][name] += n
+
+    def get(self, channel: str, name: str) -> int:
+        with self._lock:
+            return self._c[channel][name]
+
+    def to_dict(self) -> dict[str, dict[str, int]]:
+        """``{channel: {name: n}}`` plus a ``"total"`` entry, for summary.json."""
+        with self._lock:
+            out = {ch: dict(v) for ch, v in self._c.items()}
+        out["total"] = {n: sum(out[ch][n] for ch in CHANNELS) for n in COUNTER_NAMES}
+        return out
+
+    @classmethod
+    def merge(cls, *parts: "FaultCounters | Mapping[str, Mapping[str, int]]") -> "FaultCounters":
+        """Sum several processes' counters (objects or their ``to_dict()``;
+        a ``"total"`` entry is ignored and recomputed)."""
+        out = cls()
+        for part in parts:
+            d = part.to_dict() if isinstance(part, FaultCounters) else part
+            for ch in CHANNELS:
+                for name, n in d.get(ch, {}).items():
+                    if name not in COUNTER_NAMES:
+                        raise ValueError(f"{ch}.{name}: unknown fault counter")
+                    out._c[ch][name] += int(n)
+        return out
+
+    def violations(self) -> list[str]:
+        """The counter identities (module docstring) that do not hold; empty
+        when all do."""
+        bad = []
+        d = self.to_dict()
+        for ch in (*CHANNELS, "total"):
+            c = d[ch]
+            rhs = c["rejected"] + c["dropped"] + c["pending"] + c["discarded"] + c["delivered"] - c["duplicated"]
+            if c["received"] != rhs:
+                bad.append(f"{ch}: received {c['received']} != rejected + dropped + pending + "
+                           f"discarded + delivered - duplicated = {rhs}")
+            if c["reordered"] > c["delayed"]:
+                bad.append(f"{ch}: reordered {c['reordered']} > delayed {c['delayed']}")
+            if c["duplicated"] > c["delivered"]:
+                bad.append(f"{ch}: duplicated {c['duplicated']} > delivered {c['delivered']}")
+        return bad
+
+
+class _Subscription:
+    """Handle returned by :meth:`FaultyTransport.subscribe`."""
+
+    def __init__(self, callback: SampleCallback) -> None:
+        self.callback = callback
+        self.closed = False
+        self.inner: Closeable | None = None
+
+    def close(self) -> None:
+        self.closed = True
+        if self.inner is not None:
+            self.inner.close()
+
+
+class FaultyTransport:
+    """A Transport that applies a fault plan to what it receives (see module
+    docstring for parameters, semantics and counters)."""
+
+    def __init__(self, inner: Transport, plan: FaultPlan, me: int | str,
+                 clock: Callable[[], int], counters: FaultCounters,
+                 channel_of: ChannelOf, seq_of: Callable[[bytes], "int | None"], *,
+                 tick_of: Callable[[bytes], "int | None"] | None = None,
+                 realtime: bool = False, fault_log_size: int = 1000) -> None:
+        if me == "world":
+            self.me = WORLD
+        elif isinstance(me, int) and not isinstance(me, bool) and me >= 0:
+            self.me = me
+        else:
+            raise ValueError(f"me = {me!r}: expected an agent id (int >= 0) or 'world'")
+        self.inner = inner
+        self.run = inner.run
+        self.plan = plan
+        self.clock = clock
+        self.counters = counters
+        self.channel_of = channel_of
+        self.seq_of = seq_of
+        self.tick_of = tick_of
+        self.realtime = realtime
+        self._lock = threading.Lock()
+        self._order = itertools.count()
+        self._held: list[tuple[Any, ...]] = []  # heap
+        self._sense_history: dict[str, dict[int, list[bytes]]] = {}
+        self._sense_keep = _max_sense_delay_ticks(plan)
+        self._log: deque[dict[str, Any]] = deque(maxlen=max(0, fault_log_size))
+        self._closed = False
+        self._timer: threading.Thread | None = None
+        self._wake = threading.Condition(self._lock)
+        if realtime:
+            for i, f in enumerate(plan.message):
+                if f.kind == "delay" and f.delay_ms == 0.0 and f.delay_ticks != 0:
+                    log.warning("fault message[%d] delays only in ticks; it has no effect in realtime", i)
+
+    # ------------------------------------------------------------------ Transport
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish through the inner transport (counted as published)."""
+        ch = self.channel_of(key)
+        if ch is not None:
+            self.counters.add(ch[0], "published")
+        self.inner.put(key, payload)
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable:
+        """Subscribe through the inner transport, with faults applied."""
+        sub = _Subscription(callback)
+        sub.inner = self.inner.subscribe(key_expr, lambda k, p: self._on_sample(sub, k, p))
+        return sub
+
+    def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
+        """Passed through unchanged (sense faults act at the querying agent)."""
+        return self.inner.queryable(key_expr, handler)
+
+    def get(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> list[bytes]:
+        """Query through the inner transport; sense faults applied (module
+        docstring)."""
+        ch = self.channel_of(key)
+        replies = self.inner.get(key, payload, timeout_s)
+        if ch is None or ch[0] != "sense" or ch[1] == self.me:
+            return replies
+        channel, sender = ch
+        tick = int(self.clock())
+        self.counters.add(channel, "received")
+        with self._lock:
+            hist = self._sense_history.setdefault(key, {})
+            hist[tick] = list(replies)
+            for old in [t for t in hist if t < tick - self._sense_keep]:
+                del hist[old]
+        d = decide(self.plan, channel, sender, self.me, tick, tick)
+        if d.dropped:
+            self._record(channel, sender, tick, tick, d, "drop")
+            self.counters.add(channel, "dropped")
+            return []
+        if self.realtime and d.delay_ms > 0:
+            self._record(channel, sender, tick, tick, d, "delay")
+            self.counters.add(channel, "delayed")
+            time.sleep(d.delay_ms / 1000.0)
+        elif not self.realtime and d.delay_ticks > 0:
+            with self._lock:
+                old = self._sense_history[key].get(tick - d.delay_ticks)
+            if old is None:
+                self._record(channel, sender, tick, tick, d, "drop (no reply that old)")
+                self.counters.add(channel, "dropped")
+                return []
+            self._record(channel, sender, tick, tick, d, "delay")
+            self.counters.add(channel, "delayed")
+            replies = list(old)
+        self.counters.add(channel, "delivered")
+        return replies
+
+    def liveliness_token(self, key: str) -> Closeable:
+        return self.inner.liveliness_token(key)
+
+    def watch_liveliness(self, key_expr: str, callback: LivelinessCallback,
+                         history: bool = True) -> Closeable:
+        return self.inner.watch_liveliness(key_expr, callback, history)
+
+    def close(self) -> None:
+        """Stop the timer thread, discard held messages, close the inner
+        transport.  Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            held, self._held = self._held, []
+            self._wake.notify_all()
+            timer = self._timer
+        for entry in held:
+            self._discard(entry)
+        if timer is not None and timer is not threading.current_thread():
+            timer.join(timeout=5.0)
+            if timer.is_alive():  # pragma: no cover - a callback blocked for 5 s
+                log.error("fault timer thread did not stop")
+        self.inner.close()
+
+    # ------------------------------------------------------------------ holding
+
+    def release_due(self, tick: int) -> int:
+        """Lockstep: deliver every held message due at or before ``tick``, in
+        (due tick, sent tick, sender, seq) order, in the caller's thread.
+        Returns the number of messages (not copies) released.  In realtime
+        the timer thread releases them and this returns 0."""
+        if self.realtime:
+            return 0
+        due = []
+        with self._lock:
+            while self._held and self._held[0][0] <= tick:
+                due.append(heapq.heappop(self._held))
+        for entry in due:
+            self._release(entry)
+        return len(due)
+
+    def pending(self) -> int:
+        """Messages held now."""
+        with self._lock:
+            return len(self._held)
+
+    def fault_log(self) -> list[dict[str, Any]]:
+        """A copy of the bounded log of injected faults (oldest first)."""
+        with self._lock:
+            return list(self._log)
+
+    def drain_fault_log(self) -> list[dict[str, Any]]:
+        """The log of injected faults since the last drain, emptied."""
+        with self._lock:
+            out = list(self._log)
+            self._log.clear()
+        return out
+
+    # ------------------------------------------------------------------ internals
+
+    def _on_sample(self, sub: _Subscription, key: str, payload: bytes) -> None:
+        if sub.closed:
+            return
+        ch = self.channel_of(key)
+        if ch is None or ch[1] == self.me:
+            self._call(sub, key, payload)
+            return
+        channel, sender = ch
+        self.counters.add(channel, "received")
+        try:
+            seq = self.seq_of(payload)
+        except Exception:  # noqa: BLE001 - undecodable payloads are rejected, never raised
+            seq = None
+        if seq is None or isinstance(seq, bool) or not isinstance(seq, int):
+            self.counters.add(channel, "rejected")
+            self._record(channel, sender, None, None, None, "reject")
+            return
+        sent_tick = None
+        if self.tick_of is not None:
+            try:
+                sent_tick = self.tick_of(payload)
+            except Exception:  # noqa: BLE001
+                sent_tick = None
+        if sent_tick is None:
+            sent_tick = int(self.clock())
+        d = decide(self.plan, channel, sender, self.me, seq, sent_tick)
+        if d.dropped:
+            self.counters.add(channel, "dropped")
+            self._record(channel, sender, seq, sent_tick, d, "drop")
+            return
+        hold_ticks = 0 if self.realtime else d.delay_ticks
+        hold_ms = d.delay_ms if self.realtime else 0.0
+        if hold_ticks > 0 or hold_ms > 0:
+            self.counters.add(channel, "delayed")
+            if d.reordered:
+                self.counters.add(channel, "reordered")
+            self.counters.add(channel, "pending")
+            action = "+".join(r.split("[")[0] for r in d.reasons)
+            self._record(channel, sender, seq, sent_tick, d, action)
+            with self._lock:
+                if self._closed:
+                    closed = True
+                else:
+                    closed = False
+                    if self.realtime:
+                        due: float = time.monotonic() + hold_ms / 1000.0
+                    else:
+                        due = sent_tick + hold_ticks
+                    heapq.heappush(self._held, (due, sent_tick, sender, seq, next(self._order),
+                                                channel, key, payload, d.deliver_copies, sub))
+                    if self.realtime:
+                        self._ensure_timer()
+                        self._wake.notify_all()
+            if closed:
+                self.counters.add(channel, "pending", -1)
+                self.counters.add(channel, "discarded")
+            return
+        if d.deliver_copies > 1:
+            self._record(channel, sender, seq, sent_tick, d, "duplicate")
+        self._deliver(channel, sub, key, payload, d.deliver_copies)
+
+    def _release(self, entry: tuple[Any, ...]) -> None:
+        _, sent_tick, sender, seq, _, channel, key, payload, copies, sub = entry
+        self.counters.add(channel, "pending", -1)
+        if sub.closed:
+            self.counters.add(channel, "discarded")
+            return
+        log.debug("fault release channel=%s sender=%s receiver=%s seq=%s sent_tick=%s",
+                  channel, sender, self.me, seq, sent_tick)
+        self._deliver(channel, sub, key, payload, copies)
+
+    def _discard(self, entry: tuple[Any, ...]) -> None:
+        channel = entry[5]
+        self.counters.add(channel, "pending", -1)
+        self.counters.add(channel, "discarded")
+
+    def _deliver(self, channel: str, sub: _Subscription, key: str, payload: bytes, copies: int) -> None:
+        self.counters.add(channel, "delivered", copies)
+        if copies > 1:
+            self.counters.add(channel, "duplicated", copies - 1)
+        for _ in range(copies):
+            self._call(sub, key, payload)
+
+    def _call(self, sub: _Subscription, key: str, payload: bytes) -> None:
+        try:
+            sub.callback(key, payload)
+        except Exception:  # noqa: BLE001 - callbacks must not raise; never let one kill a release
+            log.exception("subscription callback raised on %s", key)
+
+    def _record(self, channel: str, sender: int, seq: int | None, tick: int | None,
+                d: Decision | None, action: str) -> None:
+        log.debug("fault %s channel=%s sender=%s receiver=%s seq=%s tick=%s reasons=%s",
+                  action, channel, sender, self.me, seq, tick, d.reasons if d else ())
+        if self._log.maxlen == 0:
+            return
+        entry = {"channel": channel, "sender": sender, "receiver": self.me, "seq": seq,
+                 "tick": tick, "action": action, "reasons": list(d.reasons) if d else [],
+                 "copies": d.deliver_copies if d else 0,
+                 "delay_ticks": d.delay_ticks if d else 0, "delay_ms": d.delay_ms if d else 0.0}
+        with self._lock:
+            self._log.append(entry)
+
+    def _ensure_timer(self) -> None:
+        """Start the realtime release thread (caller holds ``self._lock``)."""
+        if self._timer is None:
+            self._timer = threading.Thread(target=self._timer_loop, name="fault-timer", daemon=True)
+            self._timer.start()
+
+    def _timer_loop(self) -> None:
+        while True:
+            with self._lock:
+                while not self._closed and (not self._held or self._held[0][0] > time.monotonic()):
+                    timeout = None if not self._held else max(0.0, self._held[0][0] - time.monotonic())
+                    self._wake.wait(timeout)
+                if self._closed:
+                    return
+                now = time.monotonic()
+                due = []
+                while self._held and self._held[0][0] <= now:
+                    due.append(heapq.heappop(self._held))
+            for entry in due:
+                self._release(entry)
+
+
+def _max_sense_delay_ticks(plan: FaultPlan) -> int:
+    """Upper bound of a sense reply's delay [ticks]: how much history to keep."""
+    total = 0
+    for f in plan.message:
+        if f.channel == "sense" and f.kind == "delay":
+            spec = f.delay_ticks
+            total += spec[1] if isinstance(spec, tuple) else int(spec or 0)
+    return total
