@@ -224,7 +224,8 @@ from typing import Any, Iterable, Mapping, Sequence, Union
 import numpy as np
 
 __all__ = [
-    "WORLD", "CHANNELS", "MESSAGE_KINDS", "PROCESS_KINDS", "SENSOR_KINDS",
+    "WORLD", "CHANNELS", "MESSAGE_KINDS", "PROCESS_KINDS", "SENSOR_KINDS", "CHANNEL_KINDS",
+    "REORDER_DEFAULT_TICKS", "REORDER_DEFAULT_MS",
     "FaultPlanError", "MessageFault", "Partition", "ProcessFault", "SensorFault",
     "Fault", "FaultPlan", "Decision", "CLEAN",
     "plan_from_dict", "plan_to_dict", "parse_fault_shorthand", "plan_from_shorthand",

@@ -105,6 +105,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import logging
+import numbers
 import threading
 import time
 from collections import deque
@@ -376,10 +377,11 @@ class FaultyTransport:
             seq = self.seq_of(payload)
         except Exception:  # noqa: BLE001 - undecodable payloads are rejected, never raised
             seq = None
-        if seq is None or isinstance(seq, bool) or not isinstance(seq, int):
+        if seq is None or isinstance(seq, bool) or not isinstance(seq, numbers.Integral):
             self.counters.add(channel, "rejected")
             self._record(channel, sender, None, None, None, "reject")
             return
+        seq = int(seq)
         sent_tick = None
         if self.tick_of is not None:
             try:
