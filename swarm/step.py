@@ -101,6 +101,9 @@ class Controllers:
         self.p = np.zeros((a, dim))
         self.r = np.zeros((a, m, dim))
         self.k = -1
+        #: False until the first update: a fresh controller (tick 0, or an agent
+        #: restarted with no memory) triggers and takes its memories from its sense.
+        self.started = False
 
     # -- phase 1 ---------------------------------------------------------
 
@@ -118,7 +121,7 @@ class Controllers:
         """Evaluate the trigger at the current tick (tick 0: everyone triggers)."""
         k, prm = self.k, self.params
         test = law.event_distr(self.p, self.r, self.mask, self.dd2, self.mem_self, self.mem_nbr, prm.sigma)
-        if k == 0:
+        if not self.started:
             fired = np.ones(len(self.ids), dtype=bool)
         elif prm.trigger == "periodic":
             fired = np.full(len(self.ids), k % prm.period_ticks == 0)
@@ -152,7 +155,7 @@ class Controllers:
             self.mem_nbr[sel] = self._buf[int(tick)][1][sel]
 
     def init_memories(self) -> None:
-        """Tick 0: everyone triggered and everyone knows it."""
+        """First tick (tick 0 for everyone): all triggered and everyone knows it."""
         self.mem_self = self.p.copy()
         self.mem_nbr = self._buf[self.k][1].copy()
 
@@ -160,8 +163,9 @@ class Controllers:
         """Own memories, nominal law and CBF filter for this tick."""
         prm = self.params
         triggered = np.asarray(triggered, dtype=bool)
-        if self.k == 0:
+        if not self.started:
             self.init_memories()
+            self.started = True
         elif triggered.any():
             self.mem_self[triggered] = self.p[triggered]
         if triggered.any():

@@ -1,0 +1,332 @@
+"""The agent process: one robot's controller with only local state.
+
+It knows its id, its neighbours and their desired distances, its parameters,
+its memories and its buffer of past senses (all in a one-agent
+:class:`swarm.step.Controllers`).  It subscribes only to ``clock`` and its
+neighbours' ``event/<j>``, senses through the world's ``sense/<i>``
+queryable, and publishes ``event/<i>``, ``ready/<i>`` and ``cmd/<i>``.
+
+Lockstep (DESIGN.md): on ``clock`` phase 1 it senses, tests its trigger,
+publishes its event and ``ready``; on phase 2 it waits for the events the
+clock announces (unless the fault plan says they will not arrive by now),
+applies them, updates its control, runs the CBF filter and sends ``cmd``.
+With ``event_latency = d ≥ 1`` there is one phase per tick and events of
+tick k are applied at tick k + d.  Realtime: its own loop at 1/dt.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from swarm import messages as msg
+from swarm.plant import si_to_unicycle
+from swarm.step import ControlParams, Controllers
+
+log = logging.getLogger("swarm.agent")
+
+#: ``arrival_tick(sender, seq, sent_tick) -> tick or None``: when the fault plan
+#: lets event (sender, seq) reach this agent (None: never).  No faults: sent_tick.
+ArrivalOracle = Callable[[int, int, int], "int | None"]
+
+
+class WorldLost(RuntimeError):
+    """The world process vanished."""
+
+
+@dataclass
+class AgentStats:
+    ticks: int = 0
+    events_published: int = 0
+    events_applied: int = 0
+    event_wait_timeouts: int = 0
+    sense_failures: int = 0
+    periods_s: list = field(default_factory=list)
+
+
+class Agent:
+    """Agent ``i`` of scenario ``sc`` talking through ``transport``.
+
+    ``arrival`` is the fault plan's oracle (see :data:`ArrivalOracle`);
+    ``on_tick(k)`` is called at the start of each phase (the fault layer uses it
+    to release delayed messages).
+    """
+
+    def __init__(self, sc, i: int, transport, *, arrival: ArrivalOracle | None = None,
+                 on_tick: Callable[[int], None] | None = None):
+        if not 0 <= i < sc.n:
+            raise ValueError(f"agent id {i} outside 0..{sc.n - 1} for scenario {sc.name}")
+        self.sc = sc
+        self.i = i
+        self.t = transport
+        self.nbrs = [int(j) for j in sc.neighbours[i]]
+        self.ctl = Controllers([i], [sc.neighbours[i]], [sc.desired_sq(i)], sc.dim, ControlParams.from_scenario(sc))
+        self.arrival = arrival or (lambda j, s, k: k)
+        self.on_tick = on_tick or (lambda k: None)
+        self.dec = msg.Decoder(f"agent {i}")
+        self.stats = AgentStats()
+        self.seq = 0
+        self._clock: "queue.Queue[dict | None]" = queue.Queue()
+        self._cond = threading.Condition()
+        self._inbox: dict[int, dict[int, int]] = {j: {} for j in self.nbrs}   # j -> seq -> tick
+        self._pending: dict[tuple[int, int], int] = {}                       # announced, not yet received
+        self._announced = {j: 0 for j in self.nbrs}
+        self._world_alive = threading.Event()
+        self._world_lost = threading.Event()
+        self._handles: list = []
+        self._fired = False
+        self._test = None
+        self._phase1_tick = -1
+        self._first_seq_sync = True
+
+    # -- callbacks (transport threads) ---------------------------------------
+
+    def _on_clock(self, key: str, payload: bytes) -> None:
+        m = self.dec.decode("clock", payload, key)
+        if m is not None:
+            self._clock.put(m)
+
+    def _on_event(self, key: str, payload: bytes) -> None:
+        j = msg.sender_of(key, "event/")
+        m = self.dec.decode("event", payload, key, sender=j)
+        if m is None or j not in self._inbox:
+            return
+        with self._cond:
+            self._inbox[j][m["seq"]] = m["k"]
+            self._pending.pop((j, m["seq"]), None)
+            self._cond.notify_all()
+
+    def _on_world(self, key: str, alive: bool) -> None:
+        if alive:
+            self._world_alive.set()
+        elif self._world_alive.is_set():
+            self._world_lost.set()
+            self._clock.put(None)
+            with self._cond:
+                self._cond.notify_all()
+
+    # -- set-up ----------------------------------------------------------------
+
+    def start(self, timeout_s: float) -> None:
+        """Subscribe, declare presence, wait (bounded) for the world."""
+        self._handles.append(self.t.subscribe("clock", self._on_clock))
+        for j in self.nbrs:
+            self._handles.append(self.t.subscribe(f"event/{j}", self._on_event))
+        self._handles.append(self.t.watch_liveliness("alive/world", self._on_world, history=True))
+        self._handles.append(self.t.liveliness_token(f"alive/{self.i}"))
+        if not self._world_alive.wait(timeout_s):
+            raise TimeoutError(f"agent {self.i}: no world on run {self.t.run!r} within {timeout_s:.0f} s "
+                               "(is `swarm world` running and reachable at the endpoint?)")
+
+    # -- one tick ----------------------------------------------------------------
+
+    def _sense(self, k: int) -> tuple[np.ndarray, float, np.ndarray] | None:
+        q = msg.encode("sense_q", i=self.i, k=k, nbrs=self.nbrs)
+        deadline = time.monotonic() + self.sc.emulator["phase_timeout_s"]
+        while time.monotonic() < deadline and not self._world_lost.is_set():
+            for reply in self.t.get(f"sense/{self.i}", q, timeout_s=max(0.05, deadline - time.monotonic())):
+                m = self.dec.decode("sense", reply, f"sense/{self.i}", sender=self.i)
+                if m is None or m["k"] != k:
+                    continue
+                p = msg.floats(m["p"], self.sc.dim)
+                rows = m["r"]
+                if p is None or not isinstance(rows, list) or len(rows) != len(self.nbrs):
+                    self.dec._reject(f"sense/{self.i}", "shape")
+                    continue
+                r = [msg.floats(row, self.sc.dim) for row in rows]
+                if any(x is None for x in r):
+                    self.dec._reject(f"sense/{self.i}", "shape")
+                    continue
+                return (np.array(p), float(m["theta"]),
+                        np.array(r, dtype=float).reshape(len(self.nbrs), self.sc.dim))
+        self.stats.sense_failures += 1
+        return None
+
+    def _note_announced(self, seqs: list, k: int) -> None:
+        """Record events the clock announces (sender j, seq s, sent at tick k)."""
+        for j in self.nbrs:
+            s = seqs[j] if j < len(seqs) and isinstance(seqs[j], int) else 0
+            for new in range(self._announced[j] + 1, s + 1):
+                with self._cond:
+                    if new not in self._inbox[j]:
+                        self._pending[(j, new)] = k
+            self._announced[j] = max(self._announced[j], s)
+
+    def _wait_events(self, k: int) -> None:
+        """Wait (bounded) for the announced events due by tick k."""
+        d = self.sc.event_latency
+        deadline = time.monotonic() + self.sc.emulator["phase_timeout_s"]
+        with self._cond:
+            while True:
+                due = []
+                for (j, s), sent in list(self._pending.items()):
+                    arr = self.arrival(j, s, sent)
+                    if arr is None:
+                        del self._pending[(j, s)]      # the plan drops it: stale memory
+                    elif arr + d <= k:
+                        due.append((j, s))
+                if not due or self._world_lost.is_set():
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.stats.event_wait_timeouts += 1
+                    log.warning("agent %d: tick %d: events %s did not arrive in time; going on with stale memory",
+                                self.i, k, due[:4])
+                    for key in due:
+                        self._pending.pop(key, None)
+                    return
+                self._cond.wait(left)
+
+    def _apply_events(self, k: int) -> None:
+        """Apply received events whose tick + latency ≤ k, oldest first."""
+        d = self.sc.event_latency
+        with self._cond:
+            items = [(j, s, t) for j, box in self._inbox.items() for s, t in box.items() if t + d <= k]
+            for j, s, _ in items:
+                del self._inbox[j][s]
+        for j, s, t in sorted(items, key=lambda x: (x[1], x[0])):
+            if self.ctl.apply_events(0, j, s, t):
+                self.stats.events_applied += 1
+
+    def phase1(self, k: int, seqs: list) -> bool:
+        """Sense, test the trigger, publish event and ready.  Returns False if sensing failed."""
+        self.on_tick(k)
+        if self._first_seq_sync:
+            # A restarted agent continues its predecessor's seq numbering.
+            self.seq = max(self.seq, int(seqs[self.i]) if self.i < len(seqs) else 0)
+            self._first_seq_sync = False
+        self._note_announced(seqs, k - 1)
+        sensed = self._sense(k)
+        if sensed is None:
+            return False
+        p, theta, r = sensed
+        self._theta = theta
+        self.ctl.sense(k, p[None, :], r[None, :, :])
+        if self.sc.event_latency >= 1:
+            self._wait_events(k)
+            self._apply_events(k)
+        test = self.ctl.trigger()
+        fired = bool(test.triggered[0])
+        if fired and self.ctl.started:
+            self.seq += 1
+            self.t.put(f"event/{self.i}", msg.encode("event", i=self.i, seq=self.seq, k=k))
+            self.stats.events_published += 1
+        self.t.put(f"ready/{self.i}", msg.encode("ready", i=self.i, k=k, triggered=fired, seq=self.seq))
+        self._fired, self._test, self._phase1_tick = fired, test, k
+        return True
+
+    def phase2(self, k: int, seqs: list) -> None:
+        """Apply this tick's events, update the control, filter, send the command."""
+        if self._phase1_tick != k:
+            return                      # missed phase 1 (e.g. frozen): the world timed us out
+        if self.sc.event_latency == 0:
+            self.on_tick(k)
+            self._note_announced(seqs, k)
+            self._wait_events(k)
+            self._apply_events(k)
+        out = self.ctl.update(np.array([self._fired]))
+        u = out.u[0]
+        cmd = si_to_unicycle(out.u, np.array([self._theta]), self.sc.robot.l_m)[0] if self.sc.unicycle else np.zeros(2)
+        test = self._test
+        self.t.put(f"cmd/{self.i}", msg.encode(
+            "cmd", i=self.i, k=k, u=u.tolist(), cmd=cmd.tolist(), tau1=bool(out.tau1[0]), tau2=bool(out.tau2[0]),
+            qp=bool(out.qp_active[0]), u_bar=self.ctl.u_bar[0].tolist(), e=float(test.e_norm[0]),
+            thr=float(test.threshold[0]) if np.isfinite(test.threshold[0]) else -1.0, lhs=float(test.lhs[0]),
+            period_s=self._period, qps=self.ctl.qp_stats.solves, qpf=self.ctl.qp_stats.fallbacks))
+        self.stats.ticks += 1
+
+    # -- loops --------------------------------------------------------------------
+
+    _lockstep = True
+    _period = 0.0
+
+    def run_lockstep(self) -> None:
+        while True:
+            m = self._clock.get()
+            # After a freeze a backlog may have queued up: only the newest clock matters.
+            while m is not None:
+                try:
+                    m = self._clock.get_nowait()
+                except queue.Empty:
+                    break
+            if m is None:
+                raise WorldLost(f"agent {self.i}: the world vanished; exiting")
+            if m["end"]:
+                return
+            if m["phase"] == 1:
+                ok = self.phase1(m["k"], m["seqs"])
+                if ok and self.sc.event_latency >= 1:
+                    self.phase2(m["k"], m["seqs"])
+            elif m["phase"] == 2:
+                self.phase2(m["k"], m["seqs"])
+
+    def run_realtime(self, ticks: int | None = None) -> None:
+        """Own loop at 1/dt: sense, trigger, events, control, command; no barrier."""
+        self._lockstep = False
+        dt = self.sc.dt
+        nxt = time.monotonic()
+        last = None
+        while not self._world_lost.is_set():
+            try:
+                m = self._clock.get_nowait()
+                if m is None:
+                    raise WorldLost(f"agent {self.i}: the world vanished; exiting")
+                if m["end"]:
+                    return
+            except queue.Empty:
+                pass
+            now = time.monotonic()
+            if last is not None:
+                self._period = now - last
+                self.stats.periods_s.append(self._period)
+            last = now
+            sensed = self._sense_realtime()
+            if sensed is not None:
+                k, p, theta, r = sensed
+                self._theta = theta
+                if k > self.ctl.k:
+                    self.ctl.sense(k, p[None, :], r[None, :, :])
+                    self._apply_events(k)
+                    test = self.ctl.trigger()
+                    fired = bool(test.triggered[0])
+                    if fired and self.ctl.started:
+                        self.seq += 1
+                        self.t.put(f"event/{self.i}", msg.encode("event", i=self.i, seq=self.seq, k=k))
+                        self.stats.events_published += 1
+                    self._fired, self._test, self._phase1_tick = fired, test, k
+                    self.phase2(k, [])
+            nxt += dt
+            delay = nxt - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                nxt = time.monotonic()
+        raise WorldLost(f"agent {self.i}: the world vanished; exiting")
+
+    def _sense_realtime(self):
+        q = msg.encode("sense_q", i=self.i, k=-1, nbrs=self.nbrs)
+        for reply in self.t.get(f"sense/{self.i}", q, timeout_s=max(0.05, 2 * self.sc.dt)):
+            m = self.dec.decode("sense", reply, f"sense/{self.i}", sender=self.i)
+            if m is None:
+                continue
+            p = msg.floats(m["p"], self.sc.dim)
+            r = [msg.floats(row, self.sc.dim) for row in m["r"]] if isinstance(m["r"], list) else None
+            if p is None or r is None or len(r) != len(self.nbrs) or any(x is None for x in r):
+                continue
+            return m["k"], np.array(p), float(m["theta"]), np.array(r, dtype=float).reshape(len(self.nbrs), self.sc.dim)
+        self.stats.sense_failures += 1
+        return None
+
+    def close(self) -> None:
+        for h in reversed(self._handles):
+            try:
+                h.close()
+            except Exception:
+                pass
+        self._handles.clear()

@@ -1,0 +1,251 @@
+"""Process entry points of the emulator: ``swarm world``, ``swarm agent`` and the
+agent host that forks many agents quickly.
+
+Every process loads the same scenario (name or path plus the same ``--set``
+overrides), opens its own Zenoh session *after* it has started, and closes it
+explicitly on the way out.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import time
+import warnings
+from pathlib import Path
+
+log = logging.getLogger("swarm.emulate")
+
+#: Exit codes: 0 done, 2 bad input, 3 peer lost / timed out, 130 interrupted.
+EXIT_OK, EXIT_INPUT, EXIT_PEER, EXIT_INT = 0, 2, 3, 130
+
+
+def load_scenario(name: str, sets: list[str], seed: int | None = None):
+    from swarm import scenario
+    sets = list(sets)
+    if seed is not None:
+        sets.append(f"seed={seed}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", scenario.ScenarioWarning)
+        return scenario.load(name, sets)
+
+
+def credentials(path: str | None) -> tuple[str | None, str | None]:
+    """(user, password) from a credential JSON file written by ``swarm keys``."""
+    if not path:
+        return None, None
+    import json
+    d = json.loads(Path(path).read_text())
+    return d.get("user"), d.get("password")
+
+
+def open_transport(run: str, *, connect: list[str] = (), listen: list[str] = (), router: bool = False,
+                   creds: str | None = None, open_timeout_s: float = 10.0):
+    from swarm.transport.zenoh_backend import ZenohTransport, apply_zenoh_runtime_env
+    if os.environ.get("SWARM_ZENOH_RUNTIME", "default") == "compact":
+        apply_zenoh_runtime_env()
+    user, password = credentials(creds)
+    mode = "router" if router else "client"
+    return ZenohTransport(run, mode=mode, connect=list(connect), listen=list(listen), user=user,
+                          password=password, open_timeout_s=open_timeout_s, direct_callbacks=False)
+
+
+class _Stop(Exception):
+    pass
+
+
+def _raise_stop(signum, frame):  # pragma: no cover - signal path
+    raise _Stop(signal.Signals(signum).name)
+
+
+def world_main(scenario: str, sets: list[str], *, run: str, out: str, connect: list[str] = (),
+               listen: list[str] = (), mode: str = "lockstep", seed: int | None = None,
+               creds: str | None = None, viewer: bool = False, web: bool = False,
+               faults_file: str | None = None, fault_specs: list[str] = (), no_recording: bool = False) -> int:
+    """Run the world process; returns an exit code.  Results are always written."""
+    sc = load_scenario(scenario, sets, seed)
+    signal.signal(signal.SIGTERM, _raise_stop)
+    from world.world import World
+    from swarm import faults_runtime
+    plan = faults_runtime.load_plan(sc, faults_file, fault_specs)
+    t = open_transport(run, connect=connect, listen=listen, router=bool(listen) and not connect, creds=creds,
+                       open_timeout_s=sc.emulator["start_timeout_s"])
+    logger = None
+    if not no_recording:
+        logger = _live_logger(sc, run, out, mode, viewer, web)
+    hooks = faults_runtime.world_hooks(sc, plan)
+    world = World(sc, t, out, mode=mode, logger=logger, sense_filter=hooks.sense_filter,
+                  extra_summary=hooks.summary)
+    complete = False
+    code = EXIT_OK
+    try:
+        world.start()
+        print(f"world: run {run!r}, {sc.n} agents, waiting for them to be alive "
+              f"(≤ {sc.emulator['start_timeout_s']:.0f} s)", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        world.wait_for_agents(sc.emulator["start_timeout_s"])
+        world.rec.extra["startup_s"] = time.monotonic() - t0
+        print(f"world: all {sc.n} agents alive after {time.monotonic() - t0:.2f} s; {mode} run of "
+              f"{sc.ticks} ticks", file=sys.stderr, flush=True)
+        world.rec.t0 = time.perf_counter()
+        if mode == "lockstep":
+            world.run_lockstep()
+        else:
+            world.run_realtime()
+        complete = True
+    except TimeoutError as exc:
+        print(f"world: {exc}", file=sys.stderr)
+        code = EXIT_PEER
+    except (KeyboardInterrupt, _Stop):
+        print(f"world: interrupted at tick {world.k}; writing the partial run", file=sys.stderr)
+        code = EXIT_INT
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        try:
+            world.finish(complete)
+        finally:
+            world.close()
+            t.close()
+    return code
+
+
+def _live_logger(sc, run, out, mode, viewer, web):
+    try:
+        from viz.rerun_log import RunLogger, RunMeta
+    except ImportError as exc:
+        log.warning("no live recording: %s", exc)
+        return None
+    try:
+        meta = RunMeta.from_scenario(sc, run_id=run, mode=mode) if hasattr(RunMeta, "from_scenario") else None
+        if meta is None:
+            return None
+        logger = RunLogger(meta, rrd_path=Path(out) / "recording.rrd", spawn_viewer=viewer, web=web,
+                           realtime=(mode == "realtime"))
+        url = getattr(logger, "url", None)
+        if url:
+            print(f"world: web viewer at {url}", file=sys.stderr, flush=True)
+        return logger
+    except Exception as exc:
+        log.warning("no live recording: %s", exc)
+        return None
+
+
+def agent_main(scenario: str, sets: list[str], *, agent_id: int, run: str, connect: list[str],
+               mode: str = "lockstep", seed: int | None = None, creds: str | None = None,
+               faults_file: str | None = None, fault_specs: list[str] = ()) -> int:
+    """Run one agent process; returns an exit code."""
+    sc = load_scenario(scenario, sets, seed)
+    signal.signal(signal.SIGTERM, _raise_stop)
+    from agents.agent import Agent, WorldLost
+    from swarm import faults_runtime
+    plan = faults_runtime.load_plan(sc, faults_file, fault_specs)
+    try:
+        t = open_transport(run, connect=connect, creds=creds, open_timeout_s=sc.emulator["start_timeout_s"])
+    except ConnectionError as exc:
+        print(f"agent {agent_id}: {exc}", file=sys.stderr)
+        return EXIT_PEER
+    wrapped, arrival, on_tick = faults_runtime.agent_transport(sc, plan, agent_id, t)
+    agent = Agent(sc, agent_id, wrapped, arrival=arrival, on_tick=on_tick)
+    code = EXIT_OK
+    try:
+        agent.start(sc.emulator["start_timeout_s"])
+        if mode == "lockstep":
+            agent.run_lockstep()
+        else:
+            agent.run_realtime()
+    except TimeoutError as exc:
+        print(str(exc), file=sys.stderr)
+        code = EXIT_PEER
+    except WorldLost as exc:
+        print(str(exc), file=sys.stderr)
+        code = EXIT_PEER
+    except (KeyboardInterrupt, _Stop):
+        code = EXIT_INT
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        agent.close()
+        if wrapped is not t:
+            try:
+                wrapped.close()
+            except Exception:
+                pass
+        t.close()
+    return code
+
+
+def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str, connect: list[str],
+                    mode: str = "lockstep", seed: int | None = None, faults_file: str | None = None,
+                    fault_specs: list[str] = ()) -> int:
+    """Fork one OS process per agent id from a process that has imported everything.
+
+    Every child is a real process with its own PID and its own Zenoh session,
+    opened after the fork; the host reports ``AGENT <id> <pid>`` lines on
+    stdout, waits for its children, and kills them if it is told to stop.
+    Forking from a warm interpreter (numpy, msgpack, the controller, but not
+    zenoh, see below) makes start-up fast and shares the interpreter's pages
+    (copy-on-write), which keeps PSS per agent small.
+    """
+    load_scenario(scenario, sets, seed)          # validate once before forking
+    import agents.agent  # noqa: F401  (warm imports shared by the children)
+    import msgpack  # noqa: F401
+    from swarm import faults_runtime  # noqa: F401
+    import swarm.transport.zenoh_backend  # noqa: F401  (imports zenoh lazily)
+    # Never import zenoh itself before forking: a child forked from a process
+    # that has loaded zenoh's native module loses messages and stalls (measured
+    # with eclipse-zenoh 1.10.2); each child imports it after the fork.
+    children: dict[int, int] = {}
+
+    def stop(signum, frame):
+        for pid in children.values():
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    for i in ids:
+        pid = os.fork()
+        if pid == 0:  # child
+            code = 1
+            try:
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                signal.signal(signal.SIGINT, signal.SIG_DFL)
+                _die_with_parent()
+                code = agent_main(scenario, sets, agent_id=i, run=run, connect=connect, mode=mode, seed=seed,
+                                  faults_file=faults_file, fault_specs=fault_specs)
+            except BaseException as exc:  # never return into the host's loop
+                print(f"agent {i}: {exc!r}", file=sys.stderr)
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
+        children[i] = pid
+        print(f"AGENT {i} {pid}", flush=True)
+    worst = 0
+    while children:
+        try:
+            pid, status = os.wait()
+        except ChildProcessError:
+            break
+        except InterruptedError:
+            continue
+        for i, p in list(children.items()):
+            if p == pid:
+                del children[i]
+                code = os.waitstatus_to_exitcode(status)
+                if code not in (0, EXIT_INT, -signal.SIGTERM):
+                    worst = max(worst, abs(code))
+    return worst
+
+
+def _die_with_parent() -> None:
+    """Linux: deliver SIGTERM to this process when its parent dies."""
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except Exception:  # pragma: no cover - non-Linux
+        pass

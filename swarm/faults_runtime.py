@@ -1,0 +1,108 @@
+"""Wiring the fault plan (:mod:`swarm.faults`) into the processes.
+
+The controller never sees a fault: an agent gets a
+:class:`~swarm.transport.faulty.FaultyTransport` instead of its plain one, an
+arrival oracle (which announced events will reach it, and when), and a tick
+hook that releases held messages; the world gets a sensing filter (noise,
+range limit).  Process faults (kill, freeze, restart) are executed by the
+launcher (:mod:`swarm.launcher`).  With an empty plan everything here is the
+identity, so a fault-free run is exactly the plain one.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+
+from swarm import faults as fl
+
+
+def load_plan(sc, faults_file: str | None = None, specs: list[str] | tuple[str, ...] = ()) -> fl.FaultPlan:
+    """The scenario's ``[faults]``, plus a TOML/JSON file, plus ``--fault`` shorthands."""
+    plan = fl.plan_from_dict(sc.faults_dict(), seed=sc.seed, n_agents=sc.n) if sc.faults_dict() else \
+        fl.FaultPlan.empty(sc.seed)
+    if faults_file:
+        path = Path(faults_file)
+        if not path.exists():
+            raise fl.FaultPlanError("--faults", faults_file, "file does not exist")
+        text = path.read_text()
+        if path.suffix == ".json":
+            d = json.loads(text)
+        else:
+            import tomllib
+            d = tomllib.loads(text)
+        d = d.get("faults", d)
+        extra = fl.plan_from_dict(d, seed=plan.seed, n_agents=sc.n)
+        plan = plan.add(*extra.message, *extra.partitions, *extra.process, *extra.sensor)
+    if specs:
+        plan = fl.plan_from_shorthand(list(specs), seed=plan.seed, n_agents=sc.n, base=plan)
+    return plan
+
+
+def _seq_of(payload: bytes) -> int | None:
+    m = msgpack.unpackb(payload, raw=False)
+    if not isinstance(m, dict):
+        return None
+    v = m.get("seq", m.get("k"))
+    return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+def _tick_of(payload: bytes) -> int | None:
+    m = msgpack.unpackb(payload, raw=False)
+    v = m.get("k") if isinstance(m, dict) else None
+    return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+def has_message_faults(plan: fl.FaultPlan) -> bool:
+    return bool(plan.message or plan.partitions)
+
+
+def agent_transport(sc, plan: fl.FaultPlan, i: int, inner, realtime: bool = False):
+    """(transport, arrival oracle, tick hook) for agent ``i``."""
+    if not has_message_faults(plan):
+        return inner, None, None
+    from swarm.transport.faulty import FaultCounters, FaultyTransport, default_channel_of
+    tick = [0]
+    counters = FaultCounters()
+    t = FaultyTransport(inner, plan, i, clock=lambda: tick[0], counters=counters,
+                        channel_of=default_channel_of, seq_of=_seq_of, tick_of=_tick_of, realtime=realtime)
+    t.fault_counters = counters
+
+    def arrival(j: int, s: int, sent: int):
+        return fl.arrival_tick(plan, "event", j, i, s, sent)
+
+    def on_tick(k: int) -> None:
+        tick[0] = k
+        if not realtime:
+            t.release_due(k)
+    return t, arrival, on_tick
+
+
+@dataclass
+class WorldHooks:
+    sense_filter: Callable | None
+    summary: Callable[[], dict[str, Any]]
+
+
+def world_hooks(sc, plan: fl.FaultPlan) -> WorldHooks:
+    """Sensor faults applied where sensing happens: in the world's answer."""
+    sensor = bool(plan.sensor)
+
+    def sense_filter(i, k, p_i, theta, r, nbrs):
+        # Range limits (``range R``) are not applied yet: an out-of-range
+        # neighbour needs a "not seen" encoding in the sense reply (issue 4).
+        p_i = p_i + fl.sense_noise(plan, i, k, p_i.shape, kind="noise_odom")
+        r = r + fl.sense_noise(plan, i, k, r.shape, kind="noise_rel")
+        return p_i, theta, r
+
+    def summary() -> dict[str, Any]:
+        if plan.is_empty:
+            return {}
+        return {"fault_plan": fl.plan_to_dict(plan)}
+
+    return WorldHooks(sense_filter=sense_filter if sensor else None, summary=summary)

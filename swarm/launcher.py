@@ -1,0 +1,221 @@
+"""``swarm run``: start the world and N agent processes, supervise, stop them all.
+
+The launcher owns every process it starts, by PID: the world (whose Zenoh
+session is the router of a local run), and an agent host that forks one OS
+process per agent and reports their PIDs.  Children run in their own session
+(so a terminal's Ctrl-C reaches only the launcher, which then stops them in
+order) and die with their parent (``PR_SET_PDEATHSIG``).  On completion, error
+or Ctrl-C the launcher asks the world to stop (it writes what the run had,
+marked incomplete), then stops the agents, then kills whatever is left, and
+waits for every PID.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from swarm.emulate import EXIT_INT, EXIT_OK, load_scenario
+
+
+def _preexec() -> None:  # runs in the child between fork and exec
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
+@dataclass
+class Supervisor:
+    """Owns child processes by PID; ``stop_all`` is idempotent."""
+
+    procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    agent_pids: dict[int, int] = field(default_factory=dict)
+
+    def start(self, name: str, argv: list[str], env: dict[str, str], stdout=None) -> subprocess.Popen:
+        p = subprocess.Popen(argv, env=env, stdout=stdout, stderr=None, stdin=subprocess.DEVNULL,
+                             start_new_session=True, preexec_fn=_preexec, text=True)
+        self.procs[name] = p
+        return p
+
+    def all_pids(self) -> list[int]:
+        return [p.pid for p in self.procs.values()] + list(self.agent_pids.values())
+
+    def alive_pids(self) -> list[int]:
+        out = []
+        for pid in self.all_pids():
+            try:
+                os.kill(pid, 0)
+                out.append(pid)
+            except ProcessLookupError:
+                pass
+            except PermissionError:
+                out.append(pid)
+        return out
+
+    def signal(self, name: str, sig: int) -> None:
+        p = self.procs.get(name)
+        if p is not None and p.poll() is None:
+            try:
+                os.kill(p.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def stop_all(self, grace_s: float = 5.0) -> None:
+        """World first (it writes results), then agents, then anything left, by PID."""
+        order = ["world"] + [n for n in self.procs if n != "world"]
+        for name in order:
+            self.signal(name, signal.SIGTERM)
+            p = self.procs.get(name)
+            if p is None:
+                continue
+            try:
+                p.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                pass
+        for pid in self.agent_pids.values():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+            try:
+                p.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:  # pragma: no cover
+                pass
+        # Reap nothing else: agents are the host's children; wait for them to vanish.
+        deadline = time.monotonic() + grace_s
+        while time.monotonic() < deadline and any(_exists(pid) for pid in self.agent_pids.values()):
+            time.sleep(0.02)
+
+
+def _exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    # A zombie still "exists" until reaped by its parent; treat zombies as gone.
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def child_env() -> dict[str, str]:
+    from swarm.transport.zenoh_backend import zenoh_runtime_env
+    env = dict(os.environ)
+    if os.environ.get("SWARM_ZENOH_RUNTIME", "default") == "compact":
+        env.update(zenoh_runtime_env())
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env.setdefault("MKL_NUM_THREADS", "1")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def default_run_name(scenario_name: str) -> str:
+    stem = Path(scenario_name).stem if scenario_name.endswith(".toml") else scenario_name
+    return f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+
+
+def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "lockstep",
+        out: str | None = None, seed: int | None = None, connect: str | None = None, run_name: str | None = None,
+        viewer: bool = False, web: bool = False, fault_specs: list[str] = (), faults_file: str | None = None,
+        no_recording: bool = False, quiet: bool = False) -> tuple[int, Path, dict | None]:
+    """Launch a whole emulated run; returns (exit code, run directory, summary or None)."""
+    sc = load_scenario(scenario, list(sets), seed)
+    if faults_file or fault_specs:
+        from swarm.faults_runtime import load_plan
+        load_plan(sc, faults_file, fault_specs)  # fail fast on a bad plan, before any process starts
+    run_name = run_name or default_run_name(scenario)
+    out_dir = Path(out) if out else Path("runs") / run_name
+    out_dir.mkdir(parents=True, exist_ok=True)
+    from swarm.transport.zenoh_backend import free_tcp_endpoint
+    endpoint = connect or free_tcp_endpoint("127.0.0.1")
+    common = [scenario, "--run", run_name, "--mode", mode]
+    for s in sets:
+        common += ["--set", s]
+    if seed is not None:
+        common += ["--seed", str(seed)]
+    for f in fault_specs:
+        common += ["--fault", f]
+    if faults_file:
+        common += ["--faults", faults_file]
+    py = [sys.executable, "-m", "swarm.cli"]
+    world_argv = py + ["world"] + common + ["--out", str(out_dir)]
+    world_argv += ["--connect", endpoint] if connect else ["--listen", endpoint]
+    if viewer:
+        world_argv.append("--viewer")
+    if web:
+        world_argv.append("--web")
+    if no_recording:
+        world_argv.append("--no-recording")
+    host_argv = py + ["_agent-host"] + common + ["--ids", f"0-{sc.n - 1}", "--connect", endpoint]
+    env = child_env()
+    sup = Supervisor()
+    code = EXIT_OK
+    meta = {"run": run_name, "endpoint": endpoint, "scenario": scenario, "sets": list(sets), "mode": mode,
+            "seed": sc.seed, "argv": sys.argv, "started": time.time()}
+    (out_dir / "launch.json").write_text(json.dumps(meta, indent=2) + "\n")
+    if not quiet:
+        print(f"swarm run: {sc.name} ({sc.n} agents, {mode}) → {out_dir}  [router {endpoint}]", file=sys.stderr)
+    old_int = signal.getsignal(signal.SIGINT)
+    interrupted = threading.Event()
+
+    def on_int(signum, frame):
+        interrupted.set()
+    signal.signal(signal.SIGINT, on_int)
+    signal.signal(signal.SIGTERM, on_int)
+    try:
+        world = sup.start("world", world_argv, env)
+        time.sleep(0.05)
+        host = sup.start("agents", host_argv, env, stdout=subprocess.PIPE)
+
+        def read_pids():
+            for line in host.stdout:
+                parts = line.split()
+                if len(parts) == 3 and parts[0] == "AGENT":
+                    sup.agent_pids[int(parts[1])] = int(parts[2])
+        reader = threading.Thread(target=read_pids, daemon=True)
+        reader.start()
+        while world.poll() is None:
+            if interrupted.is_set():
+                code = EXIT_INT
+                if not quiet:
+                    print("swarm run: interrupted; stopping the world (it saves the partial run)", file=sys.stderr)
+                break
+            if host.poll() is not None and host.returncode != 0:
+                # The agents are gone; the world will time them out, but there is no point.
+                if not quiet:
+                    print(f"swarm run: the agent host exited with {host.returncode}; stopping", file=sys.stderr)
+                code = 1
+                break
+            time.sleep(0.05)
+        if world.poll() is not None and code == EXIT_OK:
+            code = world.returncode
+    finally:
+        sup.stop_all()
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        left = [pid for pid in sup.all_pids() if _exists(pid)]
+        if left:  # pragma: no cover - stop_all kills everything
+            print(f"swarm run: processes still alive after stop: {left}", file=sys.stderr)
+        meta.update(finished=time.time(), exit_code=code, pids=sup.all_pids())
+        (out_dir / "launch.json").write_text(json.dumps(meta, indent=2) + "\n")
+    summary = None
+    if (out_dir / "summary.json").exists():
+        summary = json.loads((out_dir / "summary.json").read_text())
+    return code, out_dir, summary

@@ -1,0 +1,352 @@
+"""The world process: true poses, dynamics, clock, sensing, liveness, recording.
+
+It answers ``sense/<i>`` with agent i's own controlled point and heading and
+the relative positions of the neighbours it asks for, integrates the plant with
+the commands it receives, follows every agent's liveliness token, and writes
+``summary.json`` and ``trajectory.npz`` in the reference simulator's schema
+(through the same :class:`swarm.recorder.Recorder` and :class:`swarm.physics.Physics`).
+
+Lockstep: the world opens each phase with a ``clock`` message only after every
+live agent has reported the previous one or the phase timeout passed; an agent
+that misses it is *timed out* for the tick and its robot holds still.  A dead
+agent (token gone) is not waited for; its robot stays as an obstacle.
+Realtime: the world steps at 1/dt on the wall clock, holding each robot's last
+command, and a watchdog stops a robot whose commands stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from swarm import messages as msg
+from swarm.physics import Physics
+from swarm.recorder import Recorder
+
+log = logging.getLogger("swarm.world")
+
+
+class World:
+    """World of scenario ``sc`` on ``transport``; results go to ``out_dir``.
+
+    ``sense_filter(i, k, p_i, theta_i, r)`` may perturb what agent i senses
+    (sensor faults); ``on_tick(k)`` is called at the start of each tick;
+    ``logger`` is an optional live viewer sink with ``log_tick`` and ``close``.
+    """
+
+    def __init__(self, sc, transport, out_dir: str | Path, *, mode: str = "lockstep",
+                 sense_filter: Callable | None = None, on_tick: Callable[[int], None] | None = None,
+                 logger=None, extra_summary: Callable[[], dict] | None = None):
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode = {mode!r}: must be lockstep or realtime")
+        self.sc = sc
+        self.t = transport
+        self.out = Path(out_dir)
+        self.mode = mode
+        self.phys = Physics(sc)
+        self.rec = Recorder(sc, mode)
+        self.rec.a["alive"][:] = False
+        self.sense_filter = sense_filter
+        self.on_tick = on_tick or (lambda k: None)
+        self.logger = logger
+        self.extra_summary = extra_summary
+        self.dec = msg.Decoder("world")
+        n = sc.n
+        self._lock = threading.Condition()
+        self.alive = np.zeros(n, dtype=bool)
+        self.ever_alive = np.zeros(n, dtype=bool)
+        self.seqs = [0] * n
+        self.k = 0
+        self._phase = 0
+        self._ready: dict[int, dict] = {}
+        self._cmds: dict[int, dict] = {}
+        self._p = self.phys.points()
+        self._theta = self.phys.headings()
+        self._handles: list = []
+        self.state_log: list[dict[str, Any]] = []       # agent state changes (tick, agent, state)
+        self.timeouts = np.zeros(n, dtype=np.int64)
+        self._last_cmd_time = np.full(n, -np.inf)
+        self._held = np.zeros((n, 2 if sc.unicycle else sc.dim))
+        self._periods: list[float] = []
+        self.qp_counts: dict[int, tuple[int, int]] = {}   # agent -> (solves, fallbacks), cumulative
+
+    # -- callbacks ---------------------------------------------------------------
+
+    def _on_sense(self, key: str, payload: bytes) -> bytes | None:
+        i = msg.sender_of(key, "sense/")
+        q = self.dec.decode("sense_q", payload, key, sender=i)
+        if q is None or not 0 <= i < self.sc.n:
+            return None
+        nbrs = q["nbrs"]
+        if not all(isinstance(j, int) and not isinstance(j, bool) and 0 <= j < self.sc.n for j in nbrs):
+            self.dec._reject(key, "field:nbrs")
+            return None
+        with self._lock:
+            p, theta, k = self._p, self._theta, self.k
+        idx = np.asarray(nbrs, dtype=np.int64)
+        r = p[idx] - p[i]
+        pi = p[i]
+        th = float(theta[i])
+        if self.sense_filter is not None:
+            pi, th, r = self.sense_filter(i, k, pi, th, r, idx)
+        return msg.encode("sense", i=i, k=k, p=pi.tolist(), theta=th, r=r.tolist())
+
+    def _on_ready(self, key: str, payload: bytes) -> None:
+        i = msg.sender_of(key, "ready/")
+        m = self.dec.decode("ready", payload, key, sender=i)
+        if m is None or not 0 <= i < self.sc.n:
+            return
+        with self._lock:
+            if m["seq"] > self.seqs[i]:
+                self.seqs[i] = m["seq"]
+            if m["k"] == self.k:
+                self._ready[i] = m
+                self._lock.notify_all()
+
+    def _on_cmd(self, key: str, payload: bytes) -> None:
+        i = msg.sender_of(key, "cmd/")
+        m = self.dec.decode("cmd", payload, key, sender=i)
+        if m is None or not 0 <= i < self.sc.n:
+            return
+        dim = 2 if self.sc.unicycle else self.sc.dim
+        vec = msg.floats(m["cmd"] if self.sc.unicycle else m["u"], dim)
+        if vec is None or msg.floats(m["u"], self.sc.dim) is None or msg.floats(m["u_bar"], self.sc.dim) is None:
+            self.dec._reject(key, "shape")
+            return
+        qps, qpf = m.get("qps"), m.get("qpf")
+        with self._lock:
+            if isinstance(qps, int) and isinstance(qpf, int):
+                self.qp_counts[i] = (qps, qpf)
+            if self.mode == "realtime":
+                self._held[i] = vec
+                self._last_cmd_time[i] = time.monotonic()
+                self._cmds[i] = m
+                p = m.get("period_s")
+                if isinstance(p, float) and p > 0:
+                    self._periods.append(p)
+            elif m["k"] == self.k:
+                self._cmds[i] = m
+                self._lock.notify_all()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        i = msg.sender_of(key, "alive/")
+        if i is None or not 0 <= i < self.sc.n:
+            return
+        with self._lock:
+            was = bool(self.alive[i])
+            self.alive[i] = alive
+            if alive:
+                state = "restarted" if self.ever_alive[i] and not was else "alive"
+                self.ever_alive[i] = True
+            else:
+                state = "dead"
+            if was != alive:
+                self.state_log.append({"tick": self.k, "agent": i, "state": state})
+                log.info("agent %d is %s at tick %d", i, state, self.k)
+            self._lock.notify_all()
+
+    # -- set-up ----------------------------------------------------------------
+
+    def start(self) -> None:
+        self._handles.append(self.t.queryable("sense/*", self._on_sense))
+        self._handles.append(self.t.subscribe("ready/*", self._on_ready))
+        self._handles.append(self.t.subscribe("cmd/*", self._on_cmd))
+        self._handles.append(self.t.watch_liveliness("alive/*", self._on_alive, history=True))
+        self._handles.append(self.t.liveliness_token("alive/world"))
+
+    def wait_for_agents(self, timeout_s: float) -> None:
+        """Block until all N agents are alive (bounded, with a clear message)."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while not self.alive.all():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    missing = np.flatnonzero(~self.alive).tolist()
+                    raise TimeoutError(
+                        f"world: {len(missing)} of {self.sc.n} agents not alive after {timeout_s:.0f} s "
+                        f"(missing {missing[:10]}{'…' if len(missing) > 10 else ''}); are they running and "
+                        "connected to the same endpoint and run name?")
+                self._lock.wait(min(left, 0.5))
+
+    # -- lockstep ----------------------------------------------------------------
+
+    def _clock(self, k: int, phase: int, end: bool = False) -> None:
+        with self._lock:
+            seqs = list(self.seqs)
+        self.t.put("clock", msg.encode("clock", k=k, t=k * self.sc.dt, phase=phase, seqs=seqs, end=end))
+
+    def _wait(self, box: dict, expect: np.ndarray, timeout_s: float) -> np.ndarray:
+        """Wait until ``box`` holds an entry for every expected agent that is still alive."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while True:
+                need = expect & self.alive
+                have = np.zeros(self.sc.n, dtype=bool)
+                for i in box:
+                    have[i] = True
+                if not (need & ~have).any():
+                    return have
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    late = np.flatnonzero(need & ~have)
+                    self.timeouts[late] += 1
+                    log.warning("tick %d: agents %s timed out", self.k, late.tolist()[:10])
+                    return have
+                self._lock.wait(left)
+
+    def _snapshot(self, k: int) -> None:
+        p = self.phys.points()
+        with self._lock:
+            self.k = k
+            self._p = p
+            self._theta = self.phys.headings()
+            self._ready = {}
+            if self.mode == "lockstep":
+                self._cmds = {}
+        self.rec.state(k, self.phys.pose, p, self.phys.formation_error(p))
+
+    def _record_cmds(self, k: int, cmds: dict[int, dict]) -> np.ndarray:
+        n, sc = self.sc.n, self.sc
+        dim = 2 if sc.unicycle else sc.dim
+        vec = np.zeros((n, dim))
+        moving = np.zeros(n, dtype=bool)
+        for i, m in cmds.items():
+            vec[i] = m["cmd"] if sc.unicycle else m["u"]
+            moving[i] = True
+            thr = m["thr"]
+            self.rec.control(k, [i], triggered=m["tau1"], cbf_event=m["tau2"], qp_active=m["qp"],
+                             u_bar=np.array(m["u_bar"]), u=np.array(m["u"]), e_norm=m["e"],
+                             threshold=np.inf if thr < 0 else thr, trigger_lhs=m["lhs"])
+        self.rec.a["alive"][k] = moving
+        return vec, moving
+
+    def _step(self, k: int, vec: np.ndarray, moving: np.ndarray) -> None:
+        applied = self.phys.step(vec, moving)
+        if self.sc.unicycle:
+            self.rec.a["cmd"][k] = applied
+        self._put_state(k)
+        if self.logger is not None:
+            try:
+                self._log_live(k)
+            except Exception as exc:   # the viewer never stops a run
+                log.warning("live logging failed at tick %d: %s; disabled", k, exc)
+                self.logger = None
+
+    def _put_state(self, k: int) -> None:
+        self.t.put("state", msg.encode("state", k=k, t=k * self.sc.dt, n=self.sc.n,
+                                       pose=self.phys.pose.ravel().tolist()))
+
+    def _log_live(self, k: int) -> None:
+        a = self.rec.a
+        changes = [s for s in self.state_log if s["tick"] == k]
+        self.logger.log_tick(k, k * self.sc.dt, p=a["p"][k], pose=a["pose"][k], triggered=a["triggered"][k],
+                             cbf_event=a["cbf_event"][k], qp_active=a["qp_active"][k], u_bar=a["u_bar"][k],
+                             e_norm=a["e_norm"][k], threshold=a["threshold"][k], F=float(a["F"][k]),
+                             wall_time=time.time() if self.mode == "realtime" else None,
+                             states=changes or None)
+
+    def run_lockstep(self, ticks: int | None = None) -> None:
+        K = self.sc.ticks if ticks is None else ticks
+        timeout = self.sc.emulator["phase_timeout_s"]
+        one_phase = self.sc.event_latency >= 1
+        for k in range(K):
+            self._snapshot(k)
+            self.on_tick(k)
+            with self._lock:
+                expect = self.alive.copy()
+            self._clock(k, 1)
+            if one_phase:
+                self._wait(self._cmds, expect, timeout)
+            else:
+                got = self._wait(self._ready, expect, timeout)
+                self._clock(k, 2)
+                self._wait(self._cmds, got, timeout)
+            with self._lock:
+                cmds = dict(self._cmds)
+            vec, moving = self._record_cmds(k, cmds)
+            self._step(k, vec, moving)
+
+    # -- realtime -----------------------------------------------------------------
+
+    def run_realtime(self, ticks: int | None = None) -> None:
+        K = self.sc.ticks if ticks is None else ticks
+        dt = self.sc.dt
+        watchdog = self.sc.emulator["watchdog_s"]
+        t0 = time.monotonic()
+        stamps = []
+        for k in range(K):
+            target = t0 + k * dt
+            delay = target - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            stamps.append(time.monotonic())
+            self._snapshot(k)
+            self.on_tick(k)
+            self._clock(k, 0)
+            now = time.monotonic()
+            with self._lock:
+                fresh = (now - self._last_cmd_time) <= watchdog
+                vec = np.where(fresh[:, None], self._held, 0.0)
+                cmds = {i: m for i, m in self._cmds.items() if fresh[i]}
+            self._record_cmds(k, cmds)
+            self.rec.a["alive"][k] = fresh
+            self._step(k, vec, fresh)
+        periods = np.diff(stamps) if len(stamps) > 1 else np.array([dt])
+        jit = np.abs(np.array(self._periods) - dt) * 1e3 if self._periods else np.array([np.nan])
+        self.rec.extra["realtime"] = {
+            "target_rate_hz": 1.0 / dt,
+            "world_rate_hz": float(1.0 / periods.mean()),
+            "world_period_ms_p50": float(np.percentile(periods, 50) * 1e3),
+            "world_period_ms_p99": float(np.percentile(periods, 99) * 1e3),
+            "agent_periods": len(self._periods),
+            "agent_jitter_ms_p50": float(np.nanpercentile(jit, 50)),
+            "agent_jitter_ms_p99": float(np.nanpercentile(jit, 99)),
+            "agent_jitter_ms_max": float(np.nanmax(jit)),
+            "watchdog_s": watchdog,
+        }
+
+    # -- end ------------------------------------------------------------------------
+
+    def finish(self, complete: bool) -> dict:
+        """Tell agents the run is over, write the results (also after a failure)."""
+        try:
+            self._clock(self.k, 0, end=True)
+        except Exception as exc:
+            log.warning("could not announce the end of the run: %s", exc)
+        self.rec.extra["messages"] = self.dec.to_dict()
+        self.rec.extra["agents"] = {"state_changes": self.state_log, "timeouts": self.timeouts.tolist(),
+                                    "alive_at_end": self.alive.tolist()}
+        if self.extra_summary is not None:
+            try:
+                self.rec.extra.update(self.extra_summary())
+            except Exception as exc:
+                log.warning("extra summary failed: %s", exc)
+        s = self.rec.write(self.out, complete=complete, violations=self.phys.violations,
+                           qp=_QpCounts(self.qp_counts))
+        if self.logger is not None:
+            try:
+                self.logger.close()
+            except Exception as exc:
+                log.warning("closing the live logger failed: %s", exc)
+        return s
+
+    def close(self) -> None:
+        for h in reversed(self._handles):
+            try:
+                h.close()
+            except Exception:
+                pass
+        self._handles.clear()
+
+
+class _QpCounts:
+    """QP solves and fallbacks summed over the agents' latest reports."""
+
+    def __init__(self, counts: dict[int, tuple[int, int]]):
+        self.solves = sum(c[0] for c in counts.values())
+        self.fallbacks = sum(c[1] for c in counts.values())
