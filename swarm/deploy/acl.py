@@ -72,8 +72,11 @@ def _rule(rule_id: str, flows: list[str], messages: list[str], keys: list[str]) 
 
 
 #: Capabilities → (flows, messages) at the router, as proven with 1.10.2.
-#: ``publish``: a put travels client → router (ingress).  Its delivery to a
-#: subscriber is the subscriber's ``receive`` capability (egress put).
+#: ``publish``: the put arrives (ingress put), and the router may tell the
+#: publisher about matching subscribers (egress declare_subscriber) — without
+#: that a *declared* publisher (``Session.declare_publisher``, which
+#: ZenohTransport uses) sends nothing, while ``Session.put`` still works.
+#: Delivery to a subscriber is the subscriber's ``subscribe`` capability.
 #: ``subscribe``: the declaration arrives (ingress declare_subscriber).
 #: ``query``: the query arrives (ingress query) and its replies are sent back
 #: to the querier (egress reply).  ``answer``: the queryable declaration
@@ -82,7 +85,7 @@ def _rule(rule_id: str, flows: list[str], messages: list[str], keys: list[str]) 
 #: liveliness_token.  ``watch``: ingress declare_liveliness_subscriber and
 #: liveliness_query, egress liveliness_token (the tokens it hears about).
 CAPABILITIES: dict[str, list[tuple[str, str]]] = {
-    "publish": [("ingress", "put")],
+    "publish": [("ingress", "put"), ("egress", "declare_subscriber")],
     "subscribe": [("ingress", "declare_subscriber"), ("egress", "put")],
     "query": [("ingress", "query"), ("egress", "reply")],
     "answer": [("ingress", "declare_queryable"), ("egress", "query"), ("ingress", "reply")],
@@ -92,13 +95,35 @@ CAPABILITIES: dict[str, list[tuple[str, str]]] = {
 }
 
 
+def subscriber_patterns(keys: list[str]) -> list[str]:
+    """The subscription key expressions a publisher of ``keys`` must learn of.
+
+    Declarations are checked by *inclusion* (a declared key expression must
+    lie inside a rule's ``key_exprs``), so a publisher of ``…/ready/3``
+    allowed to hear of subscribers on ``…/ready/3`` only would never hear of
+    the world's ``…/ready/*``: for a key ending in an index the wildcard
+    ``…/<kind>/*`` is added.
+    """
+    out = set(keys)
+    for k in keys:
+        head, _, last = k.rpartition("/")
+        if last.isdigit():
+            out.add(f"{head}/*")
+    return sorted(out)
+
+
 def _capability_rules(rule_id: str, capability: str, keys: list[str]) -> list[dict]:
     """The allow rules granting ``capability`` on ``keys`` (one rule per flow)."""
     by_flow: dict[str, list[str]] = {}
     for flow, message in CAPABILITIES[capability]:
         by_flow.setdefault(flow, []).append(message)
-    return [_rule(f"{rule_id}-{flow}", [flow], msgs, keys)
-            for flow, msgs in sorted(by_flow.items())]
+    rules = []
+    for flow, msgs in sorted(by_flow.items()):
+        if capability == "publish" and flow == "egress":
+            rules.append(_rule(f"{rule_id}-{flow}", [flow], msgs, subscriber_patterns(keys)))
+        else:
+            rules.append(_rule(f"{rule_id}-{flow}", [flow], msgs, keys))
+    return rules
 
 
 def _grants(run: str, n_agents: int) -> list[tuple[str, str, list[str], list[str]]]:

@@ -87,7 +87,7 @@ def router_zenoh_config(listen: list[str], *, secure_dir: Path | None = None,
         cfg.insert_json5("transport/auth", json.dumps(acl.auth_config(dictionary)))
         cfg.insert_json5("access_control", json.dumps(access))
         log.info("secure router: %d users, %d ACL rules",
-                 len(keys.read_dictionary(dictionary)), len(access["rules"]))
+                 len(keys.read_dictionary(dictionary)), len(access.get("rules") or []))
     return cfg
 
 
