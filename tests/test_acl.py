@@ -155,6 +155,8 @@ def _role_main(spec: dict) -> None:
             for k in spec.get("matching", []) if matching else []:
                 emit(ev="matching", key=k, value=matching(k))
             n += 1
+            if n % 10 == 0:
+                emit(ev="round", n=n)
             if n == rounds:
                 emit(ev="done")
         stop.wait(spec.get("period", 0.05))
@@ -413,9 +415,76 @@ def _flows(parties: list[Party]) -> set[str]:
     return f
 
 
-def _run_scenario(tmp_path: Path, access: dict) -> set[str]:
-    """Router with ``access`` + world, agent-0 (watches), agent-1 (queries
-    liveliness only), viewer; each does 15 rounds.  Returns the flows seen."""
+#: Every legitimate flow of the ablation scenario (see :func:`_ablation_parties`).
+ALL_FLOWS = {
+    "agent-0 recv clock from world", "agent-1 recv clock from world",
+    "viewer recv state from world",
+    "agent-0 recv event/1 from agent-1", "agent-1 recv event/0 from agent-0",
+    "agent-0 reply sense/0", "agent-1 reply sense/1",
+    "agent-0 live alive/world", "agent-0 live alive/1",
+    "agent-1 lget alive/world", "agent-1 lget alive/0",
+    "world live alive/0", "world live alive/1",
+    *(f"world recv {k}/{i} from agent-{i}" for k in ("event", "ready", "cmd") for i in (0, 1)),
+}
+
+
+def _enabled_by(rule_id: str, message: str) -> set[str]:
+    """The flows that removing ``message`` from rule ``rule_id`` must stop:
+    what each permission is for, stated up front and checked by ablation."""
+    def agent_puts(i: int) -> set[str]:
+        return ({f"world recv {k}/{i} from agent-{i}" for k in ("event", "ready", "cmd")}
+                | {f"agent-{1 - i} recv event/{i} from agent-{i}"})
+    world_puts = {"agent-0 recv clock from world", "agent-1 recv clock from world",
+                  "viewer recv state from world"}
+    sense = {"agent-0 reply sense/0", "agent-1 reply sense/1"}
+    table = {
+        "world-publish": world_puts,
+        "world-answer": sense,
+        "world-listen": agent_puts(0) | agent_puts(1),
+        "world-token": {"agent-0 live alive/world", "agent-1 lget alive/world"},
+        "agents-listen": {"agent-0 recv clock from world", "agent-1 recv clock from world",
+                          "agent-0 recv event/1 from agent-1",
+                          "agent-1 recv event/0 from agent-0"},
+        "viewer-listen": {"viewer recv state from world"},
+        "agent-0-publish": agent_puts(0),
+        "agent-1-publish": agent_puts(1),
+        "agent-0-query": {"agent-0 reply sense/0"},
+        "agent-1-query": {"agent-1 reply sense/1"},
+        "agent-0-token": {"world live alive/0", "agent-1 lget alive/0"},
+        "agent-1-token": {"world live alive/1", "agent-0 live alive/1"},
+    }
+    if rule_id.startswith("watch-alive"):
+        # watchers (liveliness subscribers): agent-0 and world; querier: agent-1
+        watch = {"agent-0 live alive/world", "agent-0 live alive/1", "world live alive/0",
+                 "world live alive/1"}
+        query = {"agent-1 lget alive/world", "agent-1 lget alive/0"}
+        return {"declare_liveliness_subscriber": watch, "liveliness_query": query,
+                "liveliness_token": watch | query}[message]
+    return table[rule_id.rsplit("-", 1)[0]]
+
+
+def _ablation_parties(procs: list[Party], port: int, keys_dir: Path) -> list[Party]:
+    """world, agent-0 (watches liveliness), agent-1 (only queries liveliness),
+    viewer; all on ZenohTransport (declared publishers), running until stopped."""
+    t = {"backend": "transport"}
+    return [
+        _client("world", procs, port, **_creds(keys_dir, "world"), **t,
+                queryable=["sense/*"], token=["alive/world"],
+                sub=["ready/*", "cmd/*", "event/*"], lsub=["alive/*"], put=["clock", "state"]),
+        _client("agent-0", procs, port, **_creds(keys_dir, "agent-0"), **t,
+                sub=["clock", "event/*"], token=["alive/0"], lsub=["alive/*"],
+                put=["event/0", "ready/0", "cmd/0"], get=["sense/0"]),
+        _client("agent-1", procs, port, **_creds(keys_dir, "agent-1"), **t,
+                sub=["clock", "event/*"], token=["alive/1"], lget=["alive/*"],
+                put=["event/1", "ready/1", "cmd/1"], get=["sense/1"]),
+        _client("viewer", procs, port, **_creds(keys_dir, "viewer"), **t, sub=["state"]),
+    ]
+
+
+def _run_scenario(tmp_path: Path, access: dict, must_lose: set[str]) -> set[str]:
+    """Router with ``access`` and the ablation parties.  Waits until every
+    flow not in ``must_lose`` is seen, then for 20 more rounds of every party,
+    and returns the flows seen."""
     import shutil
 
     from swarm.deploy.keys import ACL_FILE, ROUTER_DIR
@@ -426,24 +495,19 @@ def _run_scenario(tmp_path: Path, access: dict) -> set[str]:
     procs: list[Party] = []
     try:
         _router(procs, port, sdir)
-        common = {"rounds": 15, "backend": "transport"}
-        parties = [
-            _client("world", procs, port, **_creds(tmp_path, "world"), **common,
-                    queryable=["sense/*"], token=["alive/world"],
-                    sub=["ready/*", "cmd/*", "event/*"], lsub=["alive/*"],
-                    put=["clock", "state"]),
-            _client("agent-0", procs, port, **_creds(tmp_path, "agent-0"), **common,
-                    sub=["clock", "event/*"], token=["alive/0"], lsub=["alive/*"],
-                    put=["event/0", "ready/0", "cmd/0"], get=["sense/0"]),
-            _client("agent-1", procs, port, **_creds(tmp_path, "agent-1"), **common,
-                    sub=["clock", "event/*"], token=["alive/1"], lget=["alive/*"],
-                    put=["event/1", "ready/1", "cmd/1"], get=["sense/1"]),
-            _client("viewer", procs, port, **_creds(tmp_path, "viewer"), **common,
-                    sub=["state"]),
-        ]
+        parties = _ablation_parties(procs, port, tmp_path)
+        rest = ALL_FLOWS - must_lose
+        deadline = time.monotonic() + 2 * DEADLINE_S
+        while not rest <= _flows(parties):
+            if time.monotonic() > deadline:
+                raise AssertionError(f"flows not seen (load? or a rule does more than "
+                                     f"stated): {sorted(rest - _flows(parties))}")
+            time.sleep(0.05)
+        marks = {p.name: max([e["n"] for e in p.events if e["ev"] == "round"], default=0)
+                 for p in parties}
         for p in parties:
-            p.wait_for(lambda ev: any(e["ev"] == "done" for e in ev), DEADLINE_S, "rounds")
-        time.sleep(0.2)  # the last round's samples in flight
+            p.wait_for(lambda ev, p=p: any(e["ev"] == "round" and e["n"] >= marks[p.name] + 20
+                                           for e in ev), DEADLINE_S, "20 more rounds")
         return _flows(parties)
     finally:
         _teardown(procs)
@@ -468,32 +532,21 @@ def _without(access: dict, rule_index: int, message: str) -> dict:
 @pytest.mark.timeout(300)
 def test_every_acl_rule_is_needed(tmp_path, request):
     if "slow" not in (request.config.option.markexpr or ""):
-        pytest.skip("ablation (~60 s) runs only when -m selects 'slow'")
+        pytest.skip("ablation (~2 min) runs only when -m selects 'slow'")
     from swarm.deploy.acl import acl_config
     from swarm.deploy.keys import write_keys
 
     write_keys(tmp_path, n_agents=2, run=RUN)
     access = acl_config(RUN, 2)
-    base = _run_scenario(tmp_path, access)
-    expected = {
-        "agent-0 recv clock from world", "agent-1 recv clock from world",
-        "agent-0 recv event/1 from agent-1", "agent-1 recv event/0 from agent-0",
-        "agent-0 reply sense/0", "agent-1 reply sense/1",
-        "agent-0 live alive/world", "agent-0 live alive/1",
-        "agent-1 lget alive/world", "agent-1 lget alive/0",
-        "viewer recv state from world",
-        "world live alive/0", "world live alive/1",
-        *(f"world recv {k}/{i} from agent-{i}" for k in ("event", "ready", "cmd")
-          for i in (0, 1)),
-    }
-    assert expected <= base, sorted(expected - base)
-    unneeded = []
+    assert ALL_FLOWS <= _run_scenario(tmp_path, access, set())
+    failures = []
     for i, rule in enumerate(access["rules"]):
         for message in rule["messages"]:
-            lost = base - _run_scenario(tmp_path, _without(access, i, message))
-            if not lost:
-                unneeded.append((rule["id"], message))
-    assert not unneeded, f"rules granting nothing needed: {unneeded}"
+            must_lose = _enabled_by(rule["id"], message)
+            seen = _run_scenario(tmp_path, _without(access, i, message), must_lose)
+            if seen & must_lose:
+                failures.append((rule["id"], message, sorted(seen & must_lose)))
+    assert not failures, f"permissions that were not needed for what they claim: {failures}"
 
 
 if __name__ == "__main__":
