@@ -75,6 +75,7 @@ class Agent:
         self._clock: "queue.Queue[dict | None]" = queue.Queue()
         self._cond = threading.Condition()
         self._inbox: dict[int, dict[int, int]] = {j: {} for j in self.nbrs}   # j -> seq -> tick
+        self._received: dict[int, set[int]] = {j: set() for j in self.nbrs}  # every seq ever received
         self._pending: dict[tuple[int, int], int] = {}                       # announced, not yet received
         self._announced = {j: 0 for j in self.nbrs}
         self._world_alive = threading.Event()
@@ -98,6 +99,9 @@ class Agent:
         if m is None or j not in self._inbox:
             return
         with self._cond:
+            if m["seq"] in self._received[j]:
+                return                  # a duplicate: applied once
+            self._received[j].add(m["seq"])
             self._inbox[j][m["seq"]] = m["k"]
             self._pending.pop((j, m["seq"]), None)
             self._cond.notify_all()
@@ -154,7 +158,7 @@ class Agent:
             s = seqs[j] if j < len(seqs) and isinstance(seqs[j], int) else 0
             for new in range(self._announced[j] + 1, s + 1):
                 with self._cond:
-                    if new not in self._inbox[j]:
+                    if new not in self._received[j]:
                         self._pending[(j, new)] = k
             self._announced[j] = max(self._announced[j], s)
 

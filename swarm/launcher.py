@@ -172,13 +172,15 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
     (out_dir / "launch.json").write_text(json.dumps(meta, indent=2) + "\n")
     if not quiet:
         print(f"swarm run: {sc.name} ({sc.n} agents, {mode}) → {out_dir}  [router {endpoint}]", file=sys.stderr)
-    old_int = signal.getsignal(signal.SIGINT)
     interrupted = threading.Event()
+    main_thread = threading.current_thread() is threading.main_thread()
+    old_int = signal.getsignal(signal.SIGINT) if main_thread else None
 
     def on_int(signum, frame):
         interrupted.set()
-    signal.signal(signal.SIGINT, on_int)
-    signal.signal(signal.SIGTERM, on_int)
+    if main_thread:          # signal handlers can only be set from the main thread
+        signal.signal(signal.SIGINT, on_int)
+        signal.signal(signal.SIGTERM, on_int)
     try:
         world = sup.start("world", world_argv, env)
         time.sleep(0.05)
@@ -208,8 +210,9 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
             code = world.returncode
     finally:
         sup.stop_all()
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if main_thread:
+            signal.signal(signal.SIGINT, old_int)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
         left = [pid for pid in sup.all_pids() if _exists(pid)]
         if left:  # pragma: no cover - stop_all kills everything
             print(f"swarm run: processes still alive after stop: {left}", file=sys.stderr)

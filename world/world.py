@@ -261,7 +261,10 @@ class World:
                 expect = self.alive.copy()
             self._clock(k, 1)
             if one_phase:
-                self._wait(self._cmds, expect, timeout)
+                # Readies carry the event seqs the next clock announces: wait for them too
+                # (ready and cmd arrive on different subscriber threads, in either order).
+                got = self._wait(self._ready, expect, timeout)
+                self._wait(self._cmds, got, timeout)
             else:
                 got = self._wait(self._ready, expect, timeout)
                 self._clock(k, 2)

@@ -1,0 +1,252 @@
+"""The emulator against the reference simulator.
+
+Fast tests run world and agents as threads over the in-memory bus; the
+``multiprocess`` ones launch real OS processes over Zenoh with ``swarm run``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from swarm import messages, reference, results, scenario
+from swarm.launcher import run as launch
+from swarm.transport.memory import MemoryBus
+
+ARRAYS = ("p", "pose", "triggered", "cbf_event", "u", "u_bar", "e_norm", "F", "cmd")
+
+
+def _load(name, sets=()):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return scenario.load(name, list(sets))
+
+
+def _ref(name, sets=()):
+    s = reference.simulate(_load(name, sets))
+    return s, s.pop("_arrays")
+
+
+def run_in_memory(sc, out_dir):
+    """World and N agents as threads on one MemoryBus (same code as the processes)."""
+    from agents.agent import Agent
+    from world.world import World
+    bus = MemoryBus()
+    world = World(sc, bus.transport("mem"), out_dir)
+    world.start()
+    agents = [Agent(sc, i, bus.transport("mem")) for i in range(sc.n)]
+    threads = []
+    for a in agents:
+        a.start(5.0)
+        th = threading.Thread(target=a.run_lockstep, daemon=True)
+        th.start()
+        threads.append(th)
+    world.wait_for_agents(5.0)
+    world.run_lockstep()
+    summary = world.finish(True)
+    for th in threads:
+        th.join(5.0)
+        assert not th.is_alive()
+    return summary, world.rec.arrays()
+
+
+def assert_equivalent(ref_summary, ref_arrays, summary, arrays):
+    for k in ARRAYS:
+        assert arrays[k].shape == ref_arrays[k].shape, k
+        if arrays[k].dtype == bool:
+            assert np.array_equal(arrays[k], ref_arrays[k]), k
+        else:
+            np.testing.assert_allclose(arrays[k], ref_arrays[k], rtol=0, atol=1e-9, err_msg=k)
+    assert summary["tau1_per_agent"] == ref_summary["tau1_per_agent"]
+    assert summary["tau2_per_agent"] == ref_summary["tau2_per_agent"]
+
+
+CASES = [
+    ("paper-complete", ["ticks=300"]),
+    ("paper-cycle", ["ticks=300"]),
+    ("paper-complete", ["ticks=300", "trigger=periodic", "Ts=0.33"]),
+    ("paper-cycle", ["ticks=300", "event_latency=1"]),
+]
+
+
+@pytest.mark.parametrize("name,sets", CASES, ids=["complete", "cycle", "pt-0.33", "latency-1"])
+def test_in_memory_emulator_reproduces_reference(tmp_path, name, sets):
+    ref_s, ref_a = _ref(name, sets)
+    s, a = run_in_memory(_load(name, sets), tmp_path)
+    assert_equivalent(ref_s, ref_a, s, a)
+    assert (tmp_path / "summary.json").exists() and (tmp_path / "trajectory.npz").exists()
+
+
+def test_latency_changes_the_run():
+    s0, _ = _ref("paper-cycle", ["ticks=300"])
+    s1, _ = _ref("paper-cycle", ["ticks=300", "event_latency=1"])
+    assert s0["tau1_per_agent"] != s1["tau1_per_agent"] or s0["F_T"] != s1["F_T"]
+
+
+# ------------------------------------------------------------------ decoders
+
+def test_decoder_rejects_and_counts_bad_messages():
+    dec = messages.Decoder("test")
+    good = messages.encode("event", i=3, seq=1, k=5)
+    assert dec.decode("event", good, "event/3", sender=3) == {"v": 1, "type": "event", "i": 3, "seq": 1, "k": 5}
+    bad = [
+        b"\xc1\xff not msgpack",
+        msgpack.packb([1, 2, 3]),
+        msgpack.packb({"v": 99, "type": "event", "i": 3, "seq": 1, "k": 5}),
+        msgpack.packb({"v": 1, "type": "ready", "i": 3, "seq": 1, "k": 5}),
+        msgpack.packb({"v": 1, "type": "event", "i": 3, "k": 5}),
+        msgpack.packb({"v": 1, "type": "event", "i": 3, "seq": "one", "k": 5}),
+        msgpack.packb({"v": 1, "type": "event", "i": 3, "seq": True, "k": 5}),
+    ]
+    for b in bad:
+        assert dec.decode("event", b, "event/3", sender=3) is None
+    assert dec.decode("event", good, "event/4", sender=4) is None   # claims sender 3 on key event/4
+    d = dec.to_dict()
+    assert d["accepted"] == 1 and d["rejected"] == len(bad) + 1
+    assert set(d["rejected_by_reason"]) >= {"malformed", "not-a-map", "version", "type", "field:seq", "sender"}
+
+
+def test_encode_checks_schema():
+    with pytest.raises(ValueError, match="lacks fields"):
+        messages.encode("event", i=1, seq=2)
+
+
+def test_world_survives_garbage_on_its_keys(tmp_path):
+    """Garbage on ready/cmd/sense never raises out of a callback and is counted."""
+    sc = _load("small-triangle", ["ticks=20"])
+    from agents.agent import Agent
+    from world.world import World
+    bus = MemoryBus()
+    world = World(sc, bus.transport("g"), tmp_path)
+    world.start()
+    rogue = bus.transport("g")
+    agents = [Agent(sc, i, bus.transport("g")) for i in range(sc.n)]
+    for a in agents:
+        a.start(5.0)
+    for key in ("ready/0", "cmd/1", "ready/9", "clock", "event/2"):
+        rogue.put(key, b"\x00garbage")
+    rogue.put("cmd/0", messages.encode("cmd", i=1, k=0, u=[0.0, 0.0], cmd=[0.0, 0.0], tau1=False, tau2=False,
+                                       qp=False, u_bar=[0.0, 0.0], e=0.0, thr=0.0, lhs=0.0))
+    assert rogue.get("sense/0", b"junk") == []
+    threads = [threading.Thread(target=a.run_lockstep, daemon=True) for a in agents]
+    for th in threads:
+        th.start()
+    world.run_lockstep()
+    s = world.finish(True)
+    assert s["complete"] and s["messages"]["rejected"] >= 4
+    ref_s, ref_a = _ref("small-triangle", ["ticks=20"])
+    assert_equivalent(ref_s, ref_a, s, world.rec.arrays())
+
+
+# ------------------------------------------------------------ real processes
+
+def _no_leftovers(run_name: str) -> list[str]:
+    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if run_name in line and "ps -eo" not in line]
+
+
+MP_CASES = [
+    ("paper-complete", []),
+    ("paper-cycle", []),
+    ("paper-complete", ["trigger=periodic", "Ts=0.33", "ticks=600"]),
+    ("paper-cycle", ["event_latency=1", "ticks=600"]),
+]
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("name,sets", MP_CASES, ids=["complete", "cycle", "pt-0.33", "latency-1"])
+def test_processes_reproduce_reference(tmp_path, name, sets):
+    run_name = f"eq-{name}-{len(sets)}-{os.getpid()}"
+    code, out, s = launch(name, sets=sets, out=str(tmp_path / "run"), run_name=run_name, no_recording=True,
+                          quiet=True)
+    assert code == 0 and s is not None and s["complete"], (code, s and s.get("complete"))
+    ref_s, ref_a = _ref(name, sets)
+    assert_equivalent(ref_s, ref_a, s, results.read_trajectory(out))
+    assert s["violations"] == ref_s["violations"]
+    assert s["qp"] == ref_s["qp"]
+    assert _no_leftovers(run_name) == []
+    launch_meta = json.loads((out / "launch.json").read_text())
+    assert len(launch_meta["pids"]) == 2 + _load(name, sets).n
+
+
+@pytest.mark.multiprocess
+def test_two_runs_at_once_do_not_hear_each_other(tmp_path):
+    cfg = [("a", ["alpha=0.5", "ticks=150"]), ("b", ["alpha=0.2", "ticks=150"])]
+    outs: dict[str, tuple] = {}
+
+    def go(tag, sets):
+        outs[tag] = launch("small-triangle", sets=sets, out=str(tmp_path / tag), run_name=f"iso-{tag}-{os.getpid()}",
+                           no_recording=True, quiet=True)
+    ths = [threading.Thread(target=go, args=c) for c in cfg]
+    for th in ths:
+        th.start()
+    for th in ths:
+        th.join(120)
+    for tag, sets in cfg:
+        code, out, s = outs[tag]
+        assert code == 0 and s["complete"]
+        ref_s, ref_a = _ref("small-triangle", sets)
+        assert_equivalent(ref_s, ref_a, s, results.read_trajectory(out))
+        assert s["messages"]["rejected"] == 0
+
+
+@pytest.mark.multiprocess
+def test_ctrl_c_saves_partial_run_and_stops_everything(tmp_path):
+    run_name = f"int-{os.getpid()}"
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "swarm.cli", "run", "paper-complete", "--set", "ticks=100000",
+                          "--out", str(out), "--run", run_name, "--no-recording"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if (out / "launch.json").exists() and len(_no_leftovers(run_name)) >= 8:
+                break
+            time.sleep(0.2)
+        time.sleep(2.0)
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] is False and s["ticks"] > 0
+    assert "INCOMPLETE" in stdout
+    time.sleep(0.5)
+    assert _no_leftovers(run_name) == []
+
+
+@pytest.mark.multiprocess
+def test_agent_without_world_gives_up_with_a_clear_message(tmp_path):
+    from swarm.transport.zenoh_backend import free_tcp_endpoint
+    ep = free_tcp_endpoint()
+    p = subprocess.run([sys.executable, "-m", "swarm.cli", "agent", "small-triangle", "--id", "0", "--run", "lonely",
+                        "--connect", ep, "--set", "emulator.start_timeout_s=2"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 3
+    assert "could not reach" in p.stderr or "no world" in p.stderr
+
+
+@pytest.mark.multiprocess
+def test_realtime_mode_reports_rate_and_jitter(tmp_path):
+    code, out, s = launch("small-triangle", sets=["ticks=60"], mode="realtime", out=str(tmp_path / "rt"),
+                          run_name=f"rt-{os.getpid()}", no_recording=True, quiet=True)
+    assert code == 0 and s["complete"]
+    rt = s["realtime"]
+    assert 0.5 * rt["target_rate_hz"] < rt["world_rate_hz"] < 1.5 * rt["target_rate_hz"]
+    assert rt["agent_periods"] > 0 and rt["agent_jitter_ms_p50"] >= 0
+    arr = results.read_trajectory(out)
+    assert arr["triggered"].any()
+    assert np.linalg.norm(arr["p"][-1] - arr["p"][0]) > 0   # the robots moved
