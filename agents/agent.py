@@ -254,7 +254,7 @@ class Agent:
         while True:
             m = self._clock.get()
             # After a freeze a backlog may have queued up: only the newest clock matters.
-            while m is not None:
+            while m is not None and not m["end"]:
                 try:
                     m = self._clock.get_nowait()
                 except queue.Empty:

@@ -118,12 +118,13 @@ def _live_logger(sc, run, out, mode, viewer, web):
         log.warning("no live recording: %s", exc)
         return None
     try:
-        meta = RunMeta.from_scenario(sc, run_id=run, mode=mode) if hasattr(RunMeta, "from_scenario") else None
-        if meta is None:
-            return None
+        meta = RunMeta(scenario=sc.name, run_id=run, N=sc.n, D=sc.dim, plant=sc.plant, dt=sc.dt,
+                       edges=sc.edges, desired=sc.desired, target=sc.target_points,
+                       footprint_radius=sc.robot.footprint_radius_m, arena=sc.arena, mode=mode)
+        Path(out).mkdir(parents=True, exist_ok=True)
         logger = RunLogger(meta, rrd_path=Path(out) / "recording.rrd", spawn_viewer=viewer, web=web,
                            realtime=(mode == "realtime"))
-        url = getattr(logger, "url", None)
+        url = getattr(logger, "web_url", None)
         if url:
             print(f"world: web viewer at {url}", file=sys.stderr, flush=True)
         return logger
@@ -134,9 +135,10 @@ def _live_logger(sc, run, out, mode, viewer, web):
 
 def agent_main(scenario: str, sets: list[str], *, agent_id: int, run: str, connect: list[str],
                mode: str = "lockstep", seed: int | None = None, creds: str | None = None,
-               faults_file: str | None = None, fault_specs: list[str] = ()) -> int:
-    """Run one agent process; returns an exit code."""
-    sc = load_scenario(scenario, sets, seed)
+               faults_file: str | None = None, fault_specs: list[str] = (), sc=None) -> int:
+    """Run one agent process; returns an exit code.  ``sc``: an already loaded scenario."""
+    if sc is None:
+        sc = load_scenario(scenario, sets, seed)
     signal.signal(signal.SIGTERM, _raise_stop)
     from agents.agent import Agent, WorldLost
     from swarm import faults_runtime
@@ -187,7 +189,7 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
     zenoh, see below) makes start-up fast and shares the interpreter's pages
     (copy-on-write), which keeps PSS per agent small.
     """
-    load_scenario(scenario, sets, seed)          # validate once before forking
+    sc = load_scenario(scenario, sets, seed)     # validated once, inherited by the children
     import agents.agent  # noqa: F401  (warm imports shared by the children)
     import msgpack  # noqa: F401
     from swarm import faults_runtime  # noqa: F401
@@ -214,7 +216,7 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
                 signal.signal(signal.SIGINT, signal.SIG_DFL)
                 _die_with_parent()
                 code = agent_main(scenario, sets, agent_id=i, run=run, connect=connect, mode=mode, seed=seed,
-                                  faults_file=faults_file, fault_specs=fault_specs)
+                                  faults_file=faults_file, fault_specs=fault_specs, sc=sc)
             except BaseException as exc:  # never return into the host's loop
                 print(f"agent {i}: {exc!r}", file=sys.stderr)
             finally:

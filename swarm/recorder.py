@@ -105,6 +105,12 @@ class Recorder:
             "event_latency": self.sc.event_latency,
             "seed": self.sc.seed,
             "warnings": list(self.sc.warnings),
+            "plant": self.sc.plant,
+            "dim": self.sc.dim,
+            "footprint_radius": self.sc.robot.footprint_radius_m,
+            "arena": [list(b) for b in self.sc.arena] if self.sc.arena else None,
+            "target": self.sc.target_points.tolist() if self.sc.target_points is not None else None,
+            "delta_min": self.sc.delta_min,
         }
         s.update(self.extra)
         return s

@@ -83,6 +83,7 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -134,6 +135,7 @@ def write_trajectory(run_dir: str | os.PathLike, arrays: dict[str, np.ndarray]) 
     os.close(fd)
     try:
         np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         try:

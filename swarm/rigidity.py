@@ -30,6 +30,10 @@ def is_infinitesimally_rigid(points: np.ndarray, edges: np.ndarray, tol: float =
     n, dim = points.shape
     if len(edges) == 0:
         return n <= 1
-    s = np.linalg.svd(rigidity_matrix(points, edges), compute_uv=False)
-    rank = int((s > tol * max(1.0, s[0])).sum())
+    r = rigidity_matrix(points, edges)
+    # rank R = rank RᵀR; the (N·D)² Gram matrix is much cheaper than an SVD of
+    # the M × N·D matrix for large swarms.  Eigenvalues are squared singular values.
+    w = np.linalg.eigvalsh(r.T @ r)
+    top = max(float(w[-1]), 1e-300)
+    rank = int((w > (tol * tol) * max(1.0, top) + 1e-12 * top).sum())
     return rank >= rigidity_rank_needed(n, dim)
