@@ -1,0 +1,405 @@
+"""The reference simulator (swarm.reference, swarm.physics, swarm.recorder,
+swarm.results): the run schema, the metrics recomputed from the trajectory,
+determinism, batch equivalence with one-agent Controllers, partial runs,
+event latency, periodic triggering and the CBF's minimum-distance guarantee."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from swarm import reference
+from swarm import scenario as S
+from swarm.physics import Physics
+from swarm.plant import controlled_point, si_to_unicycle
+from swarm.results import SUMMARY_KEYS, TRAJECTORY_ARRAYS, read_summary, read_trajectory
+from swarm.step import ControlParams, Controllers
+
+BALL_3D = """
+name = "ball-30"
+description = "30 single integrators on a sphere, 2 m disk graph, hemispheres split"
+n = 30
+dim = 3
+plant = "single_integrator"
+dt = 0.05
+ticks = 150
+alpha = 0.005
+sigma = 0.5
+delta_min = 1.05
+gamma = 100.0
+u_max = 0.5
+
+[initial]
+kind = "fibonacci_sphere"
+radius = 3.0
+
+[graph]
+kind = "disk"
+radius = 2.0
+
+[formation]
+kind = "hemisphere_split"
+cross_distance = 6.0
+"""
+
+CROWD = """
+name = "crowd-7"
+description = "7 single integrators on a circle asked into a heptagon far inside delta_min"
+n = 7
+dim = 2
+plant = "single_integrator"
+dt = 0.02
+ticks = 400
+alpha = 2.0
+sigma = 0.5
+delta_min = 0.25
+gamma = 100.0
+u_max = 0.5
+
+[initial]
+kind = "circle"
+radius = 0.8
+
+[graph]
+kind = "complete"
+
+[formation]
+kind = "points"
+points = [[0.1, 0.0], [0.0623, 0.0782], [-0.0223, 0.0975], [-0.0901, 0.0434],
+          [-0.0901, -0.0434], [-0.0223, -0.0975], [0.0623, -0.0782]]
+"""
+
+
+def load(name, sets=()):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", S.ScenarioWarning)
+        return S.load(name, list(sets))
+
+
+def toml(tmp_path, text, fname="sc.toml"):
+    f = tmp_path / fname
+    f.write_text(text)
+    return str(f)
+
+
+_RUNS: dict[str, dict] = {}
+
+
+def full_run(name):
+    """The full reference run of a built-in scenario, computed once per module."""
+    if name not in _RUNS:
+        _RUNS[name] = reference.simulate(load(name))
+    return _RUNS[name]
+
+
+def expected_shape(spec, sc, K):
+    sizes = {"K": K, "N": sc.n, "D": sc.dim, "P": 3 if sc.unicycle else sc.dim, "M": len(sc.edges)}
+    return tuple(sizes[s] if s in sizes else int(s) for s in spec.split("×"))
+
+
+# ------------------------------------------------------------------ schema
+
+@pytest.mark.parametrize("name, sets", [("small-triangle", []), ("paper-complete", ["ticks=200"])])
+def test_run_files_follow_the_schema(tmp_path, name, sets):
+    sc = load(name, sets)
+    s = reference.simulate(sc, tmp_path)
+    summ = read_summary(tmp_path)
+    traj = read_trajectory(tmp_path)
+    assert set(SUMMARY_KEYS) <= set(summ)
+    assert set(TRAJECTORY_ARRAYS) <= set(traj)
+    K = sc.ticks
+    for key, (spec, _) in TRAJECTORY_ARRAYS.items():
+        assert traj[key].shape == expected_shape(spec, sc, K), key
+    assert summ["schema"] == "swarm.summary/1" and summ["mode"] == "reference"
+    assert summ["complete"] is True and summ["ticks"] == K and summ["N"] == sc.n
+    assert summ["dt"] == sc.dt and summ["scenario"] == sc.name
+    # τ figures are consistent with the per-agent lists and the event arrays
+    assert len(summ["tau1_per_agent"]) == sc.n and len(summ["tau2_per_agent"]) == sc.n
+    assert summ["tau1_per_agent"] == traj["triggered"].sum(axis=0).tolist()
+    assert summ["tau2_per_agent"] == traj["cbf_event"].sum(axis=0).tolist()
+    assert summ["tau1"] == pytest.approx(np.mean(summ["tau1_per_agent"]), rel=1e-15)
+    assert summ["tau2"] == pytest.approx(np.mean(summ["tau2_per_agent"]), rel=1e-15)
+    assert summ["tau"] == pytest.approx(summ["tau1"] + summ["tau2"], rel=1e-15)
+    assert traj["triggered"][0].all()                        # tick 0: everyone triggers
+    assert not (traj["triggered"] & traj["cbf_event"]).any()  # τ¹ and τ² exclusive
+    # the returned summary is the written one
+    assert s["tau1"] == summ["tau1"] and s["J_F"] == summ["J_F"]
+    assert set(summ["violations"]) >= {"boundary", "collision", "actuator", "totals"}
+    assert summ["qp"]["solves"] >= 0 and summ["qp"]["fallbacks"] >= 0
+    np.testing.assert_array_equal(traj["edges"], sc.edges)
+    np.testing.assert_array_equal(traj["desired"], sc.desired)
+    np.testing.assert_allclose(traj["t"], np.arange(K) * sc.dt)
+    assert traj["alive"].all()
+
+
+def test_metrics_recomputed_from_the_trajectory(tmp_path):
+    """F(t_k), J_F (left rectangle), F(T) and the minimum distance from the recorded p."""
+    sc = load("paper-cycle", ["ticks=300"])
+    reference.simulate(sc, tmp_path)
+    summ, traj = read_summary(tmp_path), read_trajectory(tmp_path)
+    p = traj["p"]
+    e, dtil = sc.edges, sc.desired
+    d2 = ((p[:, e[:, 1]] - p[:, e[:, 0]]) ** 2).sum(-1)            # (K, M)
+    abs_d = np.abs(d2 - dtil ** 2)
+    deg = np.bincount(e.ravel(), minlength=sc.n)
+    per_agent = np.zeros((len(p), sc.n))
+    for m, (i, j) in enumerate(e):
+        per_agent[:, i] += abs_d[:, m]
+        per_agent[:, j] += abs_d[:, m]
+    F = (per_agent / deg).mean(axis=1)
+    np.testing.assert_allclose(traj["F"], F, rtol=1e-12)
+    assert summ["F_T"] == pytest.approx(F[-1], rel=1e-12)
+    assert summ["J_F"] == pytest.approx(sc.dt * F.sum(), rel=1e-12)
+    dist = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1) + 1e9 * np.eye(sc.n)
+    np.testing.assert_allclose(traj["min_dist"], dist.min(axis=(1, 2)), rtol=1e-12)
+    assert summ["min_distance"] == pytest.approx(dist.min(), rel=1e-12)
+    # the controlled point of each unicycle is l ahead of its centre
+    np.testing.assert_allclose(p.reshape(-1, 2), controlled_point(traj["pose"].reshape(-1, 3), sc.robot.l_m),
+                               atol=1e-15)
+    # the recorded command is the diffeomorphism of u, then wheel-clipped (never active here)
+    th = traj["pose"][:, :, 2].reshape(-1)
+    np.testing.assert_allclose(traj["cmd"].reshape(-1, 2), si_to_unicycle(traj["u"].reshape(-1, 2), th, 0.05),
+                               rtol=1e-12, atol=1e-15)
+
+
+def test_physics_formation_error_matches_law():
+    sc = load("paper-complete")
+    ph = Physics(sc)
+    p = ph.points()
+    e = sc.edges
+    abs_d = ph.edge_errors(p)
+    np.testing.assert_allclose(abs_d, np.abs(((p[e[:, 1]] - p[e[:, 0]]) ** 2).sum(1) - sc.desired ** 2))
+    # complete graph: every agent has degree 5, so F = mean over agents of Σ|D|/5 = 2Σ_edges|D|/(5N)
+    assert ph.formation_error(p) == pytest.approx(2 * abs_d.sum() / (5 * 6), rel=1e-12)
+
+
+# -------------------------------------------------------------- determinism
+
+def test_two_runs_are_bitwise_equal():
+    sc = load("paper-complete", ["ticks=600"])
+    a = reference.simulate(sc)
+    b = reference.simulate(sc)
+    for k in a["_arrays"]:
+        assert np.array_equal(a["_arrays"][k], b["_arrays"][k], equal_nan=True), k
+    for k in SUMMARY_KEYS:
+        if k != "wall_s":
+            assert a[k] == b[k], k
+
+
+# -------------------------------------------------------- batch equivalence
+
+def simulate_per_agent(sc, use_event_api=True):
+    """swarm/reference.py's loop with N one-agent Controllers (A = 1, m = own degree).
+
+    Each agent senses its own point and its neighbours' relative positions, evaluates its
+    own trigger, receives its neighbours' events (by ``apply_events`` as the emulator does,
+    or by the one-row mask) and updates.  Returns arrays shaped like the reference's.
+    """
+    phys = Physics(sc)
+    prm = ControlParams.from_scenario(sc)
+    n, K, d = sc.n, sc.ticks, sc.event_latency
+    nbrs = [np.asarray(v) for v in sc.neighbours]
+    ctls = [Controllers([i], [nbrs[i]], [sc.desired_sq(i)], sc.dim, prm) for i in range(n)]
+    for c, v in zip(ctls, nbrs):
+        assert c.nbr.shape == (1, max(1, len(v)))
+    out = {k: [] for k in ("triggered", "cbf_event", "qp_active", "u_bar", "u", "p", "e_norm", "threshold",
+                           "trigger_lhs")}
+    hist: dict[int, np.ndarray] = {}
+    seq = np.zeros(n, dtype=np.int64)
+
+    def deliver(fired, tick):
+        for i, c in enumerate(ctls):
+            if use_event_api:
+                for j in nbrs[i]:
+                    if fired[j]:
+                        c.apply_events(0, int(j), int(tick), tick)
+            else:
+                c.apply_event_mask(fired[nbrs[i]][None, :], tick)
+
+    for k in range(K):
+        p = phys.points()
+        theta = phys.headings()
+        for i, c in enumerate(ctls):
+            c.sense(k, p[i:i + 1], (p[nbrs[i]] - p[i][None, :])[None])
+        if d >= 1 and k - d >= 1:
+            deliver(hist.pop(k - d), k - d)
+        tests = [c.trigger() for c in ctls]
+        fired = np.array([t.triggered[0] for t in tests])
+        seq += fired
+        if d == 0 and k >= 1:
+            deliver(fired, k)
+        elif d >= 1:
+            hist[k] = fired
+        outs = [c.update(fired[i:i + 1]) for i, c in enumerate(ctls)]
+        u = np.concatenate([o.u for o in outs])
+        out["p"].append(p)
+        out["triggered"].append(np.concatenate([o.tau1 for o in outs]))
+        out["cbf_event"].append(np.concatenate([o.tau2 for o in outs]))
+        out["qp_active"].append(np.concatenate([o.qp_active for o in outs]))
+        out["u_bar"].append(np.concatenate([c.u_bar for c in ctls]))
+        out["u"].append(u)
+        out["e_norm"].append(np.concatenate([t.e_norm for t in tests]))
+        out["threshold"].append(np.concatenate([t.threshold for t in tests]))
+        out["trigger_lhs"].append(np.concatenate([t.lhs for t in tests]))
+        cmd = si_to_unicycle(u, theta, sc.robot.l_m) if sc.unicycle else u
+        phys.step(cmd)
+    res = {k: np.array(v) for k, v in out.items()}
+    res["qp_solves"] = sum(c.qp_stats.solves for c in ctls)
+    res["tau1_per_agent"] = seq
+    return res
+
+
+@pytest.mark.parametrize("case", ["paper-complete", "paper-cycle", "ball-3d", "paper-complete-latency1"])
+def test_batch_equivalence_with_one_agent_controllers(tmp_path, case):
+    """Bitwise the same trigger decisions, ū and u (hence trajectory) as the batched run."""
+    if case == "ball-3d":
+        sc = load(toml(tmp_path, BALL_3D))
+    elif case == "paper-complete-latency1":
+        sc = load("paper-complete", ["event_latency=1", "ticks=800"])
+    else:
+        sc = load(case)
+    ref = full_run(case) if case in ("paper-complete", "paper-cycle") else reference.simulate(sc)
+    arr = ref["_arrays"]
+    mine = simulate_per_agent(sc, use_event_api=(case != "paper-cycle"))
+    for k in ("triggered", "cbf_event", "qp_active", "u_bar", "u", "p", "e_norm", "threshold", "trigger_lhs"):
+        assert arr[k].shape == mine[k].shape, k
+        same = np.array_equal(arr[k], mine[k])
+        if not same:
+            bad = np.argwhere((arr[k] != mine[k]).reshape(len(arr[k]), -1).any(axis=1))
+            pytest.fail(f"{k} differs first at tick {int(bad[0, 0])}")
+    assert mine["qp_solves"] == ref["qp"]["solves"]
+    assert mine["tau1_per_agent"].tolist() == ref["tau1_per_agent"]
+    # the cases are not trivial: triggers are sparse, and the CBF acts where it should
+    assert 1 < ref["tau1"] < sc.ticks
+    if case in ("paper-complete", "ball-3d"):
+        assert ref["qp"]["solves"] > 0
+
+
+# ------------------------------------------------------------ partial runs
+
+def test_interrupted_run_writes_a_partial_run(tmp_path):
+    sc = load("paper-complete")
+
+    def progress(k, K):
+        if k == 50:
+            raise RuntimeError("stop here")
+
+    with pytest.raises(RuntimeError, match="stop here"):
+        reference.simulate(sc, tmp_path, progress=progress)
+    summ, traj = read_summary(tmp_path), read_trajectory(tmp_path)
+    assert summ["complete"] is False
+    assert summ["ticks"] == 50
+    assert set(SUMMARY_KEYS) <= set(summ) and set(TRAJECTORY_ARRAYS) <= set(traj)
+    for key, (spec, _) in TRAJECTORY_ARRAYS.items():
+        assert traj[key].shape == expected_shape(spec, sc, 50), key
+    assert not np.isnan(traj["p"]).any()
+    assert summ["F_T"] == pytest.approx(traj["F"][-1])
+    assert summ["tau1_per_agent"] == traj["triggered"].sum(axis=0).tolist()
+    # the partial run is the prefix of the full one
+    full = full_run("paper-complete")["_arrays"]
+    np.testing.assert_array_equal(traj["p"], full["p"][:50])
+
+
+def test_keyboard_interrupt_also_writes(tmp_path):
+    sc = load("small-triangle")
+
+    def progress(k, K):
+        if k == 7:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        reference.simulate(sc, tmp_path, progress=progress)
+    summ = read_summary(tmp_path)
+    assert summ["complete"] is False and summ["ticks"] == 7
+
+
+def test_shortened_run_is_incomplete():
+    sc = load("small-triangle")
+    s = reference.simulate(sc, ticks=20)
+    assert s["complete"] is False and s["ticks"] == 20
+    assert reference.simulate(sc)["complete"] is True
+
+
+# --------------------------------------------------------------- latency
+
+def test_event_latency_one_runs_and_differs():
+    sc0 = load("paper-complete", ["ticks=400"])
+    sc1 = load("paper-complete", ["ticks=400", "event_latency=1"])
+    assert sc1.event_latency == 1
+    a = reference.simulate(sc0)["_arrays"]
+    s1 = reference.simulate(sc1)
+    b = s1["_arrays"]
+    assert s1["complete"] and s1["ticks"] == 400
+    # tick 0 identical (everyone triggers, everyone knows), then the runs part
+    np.testing.assert_array_equal(a["u"][0], b["u"][0])
+    assert not np.array_equal(a["triggered"], b["triggered"])
+    assert not np.array_equal(a["p"], b["p"])
+    # with stale memories the formation still improves
+    assert b["F"][-1] < 0.5 * b["F"][0]
+
+
+# --------------------------------------------------------------- periodic
+
+@pytest.mark.parametrize("name", ["paper-complete", "paper-cycle", "small-triangle"])
+def test_periodic_every_tick_updates_exactly_k_times(name):
+    sc = load(name, ["trigger=periodic", "Ts=" + repr(load(name).dt), "ticks=150"])
+    assert sc.period_ticks == 1
+    s = reference.simulate(sc)
+    assert s["tau1_per_agent"] == [150] * sc.n
+    assert s["tau2_per_agent"] == [0] * sc.n and s["tau2"] == 0
+    assert s["tau1"] == 150
+
+
+def test_periodic_ten_ticks():
+    sc = load("paper-cycle", ["trigger=periodic", "Ts=0.33", "ticks=155"])
+    s = reference.simulate(sc)
+    trig = s["_arrays"]["triggered"]
+    ticks_fired = np.flatnonzero(trig.any(axis=1))
+    assert ticks_fired.tolist() == list(range(0, 155, 10))
+    assert trig[ticks_fired].all()
+    assert s["tau1_per_agent"] == [16] * 6          # ticks 0, 10, …, 150
+
+
+# ------------------------------------------------------- minimum distance
+
+def test_min_distance_paper_complete():
+    """The paper's V asks for 0.3464 m < δ_min = 0.35 on one pair: the CBF holds it off."""
+    sc = load("paper-complete")
+    s = full_run("paper-complete")
+    assert s["_arrays"]["min_dist"][0] > sc.delta_min
+    assert s["min_distance"] >= sc.delta_min - 1e-6
+    assert s["qp"]["solves"] > 0                    # the filter did act
+    assert s["qp"]["fallbacks"] == 0
+
+
+def test_min_distance_crowded_toml(tmp_path):
+    sc = load(toml(tmp_path, CROWD))
+    assert sc.warnings                              # every desired distance is below δ_min
+    s = reference.simulate(sc)
+    md = s["_arrays"]["min_dist"]
+    assert md[0] > sc.delta_min
+    assert md.min() >= sc.delta_min - 1e-6
+    assert s["tau2"] > 0 and s["qp"]["solves"] > 0
+    assert md.min() < sc.delta_min + 0.05           # crowded: they press against δ_min
+
+
+def test_min_distance_crowded_via_set():
+    sc = load("small-triangle", ["formation.distances=[[0, 1, 0.15], [0, 2, 0.15], [1, 2, 0.15]]",
+                                 "delta_min=0.3", "ticks=300"])
+    s = reference.simulate(sc)
+    md = s["_arrays"]["min_dist"]
+    assert md[0] > 0.3 and md.min() >= 0.3 - 1e-6
+    assert md.min() < 0.33 and s["qp"]["solves"] > 0
+
+
+def test_violation_tallies_paper_complete():
+    s = full_run("paper-complete")
+    v = s["violations"]
+    assert len(v["boundary"]) == 6 and v["totals"]["boundary"] == sum(v["boundary"])
+    # the CBF keeps controlled points ≥ 0.35 m apart, more than the 0.11 m footprints
+    assert v["totals"]["collision"] == 0
+    assert v["totals"]["actuator"] == 0            # u_max "sufficiently large", wheels unsaturated
+    assert math.isfinite(s["J_F"])
