@@ -63,7 +63,7 @@ def _role_main(spec: dict) -> None:
         from swarm.transport.zenoh_backend import ZenohTransport
         try:
             t = ZenohTransport(run, connect=[spec["connect"]], user=spec.get("user"),
-                               password=spec.get("password"), open_timeout_s=3.0)
+                               password=spec.get("password"), open_timeout_s=10.0)
         except Exception as e:  # noqa: BLE001
             emit(ev="open_failed", err=str(e)[:300])
             return
@@ -175,8 +175,11 @@ def _free_port() -> int:
 
 
 def _env() -> dict[str, str]:
-    env = dict(os.environ, ZENOH_RUNTIME=ZENOH_RUNTIME, PYTHONPATH=str(ROOT))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
     env.pop("RUST_LOG", None)
+    env.pop("ZENOH_RUNTIME", None)
+    if ZENOH_RUNTIME:
+        env["ZENOH_RUNTIME"] = ZENOH_RUNTIME
     return env
 
 
@@ -238,11 +241,17 @@ def _router(procs, port, secure_dir: Path) -> Party:
     r = Party("router", [PY, "-m", "swarm.deploy.router", "--listen",
                          f"tcp/127.0.0.1:{port}", "--secure-dir", str(secure_dir),
                          "--log-level", "WARNING"], procs)
-    deadline = time.monotonic() + 10
+    _wait_port(port, r)
+    return r
+
+
+def _wait_port(port: int, r: Party) -> None:
+    """Wait until the router ``r`` accepts TCP connections on ``port``."""
+    deadline = time.monotonic() + DEADLINE_S
     while True:
         try:
             socket.create_connection(("127.0.0.1", port), 0.2).close()
-            return r
+            return
         except OSError:
             if r.proc.poll() is not None or time.monotonic() > deadline:
                 raise AssertionError(f"router did not start: {''.join(r.stderr)[-800:]}")
@@ -397,13 +406,73 @@ def test_acl_enforced(tmp_path):
         _teardown(procs)
 
 
+def _lockstep(tmp_path: Path, name: str, secure: bool, n: int = 6, ticks: int = 40) -> Path:
+    """Run ``swarm world`` + ``n`` ``swarm agent`` processes through a standalone
+    router (secure or plain); return the run directory."""
+    from swarm.deploy.keys import ROUTER_DIR, credential_file
+    port = _free_port()
+    out = tmp_path / name
+    ep = f"tcp/127.0.0.1:{port}"
+    common = ["paper-complete", "--set", f"ticks={ticks}", "--run", RUN, "--connect", ep]
+    procs: list[Party] = []
+    try:
+        if secure:
+            _router(procs, port, tmp_path / ROUTER_DIR)
+        else:
+            r = Party("router", [PY, "-m", "swarm.deploy.router", "--listen", ep,
+                                 "--log-level", "WARNING"], procs)
+            _wait_port(port, r)
+        cred = (lambda user: ["--credentials", str(credential_file(tmp_path, user))]) \
+            if secure else (lambda user: [])
+        world = Party("world", [PY, "-m", "swarm.cli", "world", *common, "--out", str(out),
+                                "--no-recording", *cred("world")], procs)
+        for i in range(n):
+            Party(f"agent-{i}", [PY, "-m", "swarm.cli", "agent", *common[:1], "--id", str(i),
+                                 *common[1:], *cred(f"agent-{i}")], procs)
+        try:
+            world.proc.wait(120)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"world did not finish: {''.join(world.stderr)[-800:]}")
+        assert world.proc.returncode == 0, "".join(world.stderr)[-800:]
+        return out
+    finally:
+        _teardown(procs)
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(300)
+def test_lockstep_through_secure_router_matches_plain(tmp_path):
+    """The real world and agent processes run under the ACL, and the secure
+    run is bitwise the run through a plain router."""
+    import numpy as np
+
+    from swarm.deploy.keys import write_keys
+    write_keys(tmp_path, n_agents=6, run=RUN)
+    secure = _lockstep(tmp_path, "secure", secure=True)
+    plain = _lockstep(tmp_path, "plain", secure=False)
+    summary = json.loads((secure / "summary.json").read_text())
+    assert summary["complete"] is True and summary["N"] == 6
+    a, b = np.load(secure / "trajectory.npz"), np.load(plain / "trajectory.npz")
+    assert a.files == b.files
+    for k in a.files:
+        assert np.array_equal(a[k], b[k]), k
+
+
 # -- ablation ----------------------------------------------------------------
 
-def _flows(parties: list[Party]) -> set[str]:
-    """What each party heard from others: 'B recv K from A', 'B reply K', …"""
+def _flows(parties: list[Party], since: float | None = None) -> set[str]:
+    """What each party heard from others: 'B recv K from A', 'B reply K', …
+
+    With ``since`` (a ``time.monotonic()`` value; CLOCK_MONOTONIC is shared by
+    all processes) only samples, replies and liveliness-get results reported
+    after it count — a *sustained* flow, not a few samples that slipped out
+    before a publisher learnt that nobody may hear it.  Liveliness changes
+    ('live') happen once, so they always count."""
     f: set[str] = set()
     for p in parties:
-        for e in p.events:
+        for e in list(p.events):
+            if since is not None and e["ev"] in ("recv", "reply", "lget") and e["t"] <= since:
+                continue
             if e["ev"] == "recv" and e["payload"].split(":")[0] != p.name:
                 f.add(f"{p.name} recv {e['key']} from {e['payload'].split(':')[0]}")
             elif e["ev"] == "reply" and e["payloads"]:
@@ -440,7 +509,8 @@ def _enabled_by(rule_id: str, message: str) -> set[str]:
     table = {
         "world-publish": world_puts,
         "world-answer": sense,
-        "world-listen": agent_puts(0) | agent_puts(1),
+        "world-listen": {f"world recv {k}/{i} from agent-{i}" for k in ("event", "ready", "cmd")
+                         for i in (0, 1)},
         "world-token": {"agent-0 live alive/world", "agent-1 lget alive/world"},
         "agents-listen": {"agent-0 recv clock from world", "agent-1 recv clock from world",
                           "agent-0 recv event/1 from agent-1",
@@ -484,7 +554,7 @@ def _ablation_parties(procs: list[Party], port: int, keys_dir: Path) -> list[Par
 def _run_scenario(tmp_path: Path, access: dict, must_lose: set[str]) -> set[str]:
     """Router with ``access`` and the ablation parties.  Waits until every
     flow not in ``must_lose`` is seen, then for 20 more rounds of every party,
-    and returns the flows seen."""
+    and returns the flows sustained in those rounds (see :func:`_flows`)."""
     import shutil
 
     from swarm.deploy.keys import ACL_FILE, ROUTER_DIR
@@ -503,12 +573,15 @@ def _run_scenario(tmp_path: Path, access: dict, must_lose: set[str]) -> set[str]
                 raise AssertionError(f"flows not seen (load? or a rule does more than "
                                      f"stated): {sorted(rest - _flows(parties))}")
             time.sleep(0.05)
+        since = time.monotonic()
         marks = {p.name: max([e["n"] for e in p.events if e["ev"] == "round"], default=0)
                  for p in parties}
         for p in parties:
             p.wait_for(lambda ev, p=p: any(e["ev"] == "round" and e["n"] >= marks[p.name] + 20
                                            for e in ev), DEADLINE_S, "20 more rounds")
-        return _flows(parties)
+        sustained = _flows(parties, since)
+        assert rest <= sustained, f"flows stopped: {sorted(rest - sustained)}"
+        return sustained
     finally:
         _teardown(procs)
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 from swarm.deploy import compose, keys, router
 
-log = logging.getLogger(__name__)
 
 
 def _positive_int(text: str) -> int:
@@ -27,10 +26,25 @@ def _positive_int(text: str) -> int:
     return n
 
 
+def _friendly(fn):
+    """Report a bad value as ``error: ...`` and exit status 2, not a traceback."""
+    def wrapper(args: argparse.Namespace) -> int:
+        try:
+            return fn(args)
+        except (ValueError, FileExistsError, FileNotFoundError) as e:
+            sys.stderr.write(f"error: {e}\n")
+            return 2
+    wrapper.__name__ = fn.__name__
+    wrapper.__doc__ = fn.__doc__
+    return wrapper
+
+
+@_friendly
 def _cmd_router(args: argparse.Namespace) -> int:
     return router.main_from_args(args)
 
 
+@_friendly
 def _cmd_keys(args: argparse.Namespace) -> int:
     creds = keys.write_keys(args.dir, args.agents, args.run, overwrite=args.force)
     sys.stdout.write(f"wrote {len(creds)} credentials for run {args.run!r} to {args.dir}\n"
@@ -38,6 +52,7 @@ def _cmd_keys(args: argparse.Namespace) -> int:
     return 0
 
 
+@_friendly
 def _cmd_compose(args: argparse.Namespace) -> int:
     sys.stdout.write(compose.compose_yaml(args.n_agents, scenario=args.scenario,
                                           image=args.image, run=args.run, secure=args.secure))
@@ -78,11 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError) as e:
-        log.error("%s", e)
-        return 2
+    return args.func(args)
 
 
 if __name__ == "__main__":

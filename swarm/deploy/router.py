@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import re
 import signal
 import threading
@@ -53,6 +54,35 @@ def check_endpoint(endpoint: str) -> str:
         raise ValueError(f"bad endpoint {endpoint!r}: expected host:port after "
                          f"'{proto}/', with a port 0..65535")
     return endpoint
+
+
+#: Environment variable with a Zenoh runtime layout for the router only.
+ROUTER_RUNTIME_ENV = "SWARM_ROUTER_ZENOH_RUNTIME"
+
+
+def prepare_router_runtime(environ=None) -> str | None:
+    """Keep the one-thread ``ZENOH_RUNTIME`` of app processes away from the router.
+
+    The layout DESIGN.md gives agents and the world (``worker_threads: 1``
+    with every pool handed over to it) stalls a *router* under load: with
+    four clients streaming at 20 Hz with congestion control BLOCK (what
+    ZenohTransport uses), 2 of ~170 samples got through in 10 s, against all
+    of them with the default runtime (or with ``worker_threads: 2``): a
+    blocked forward waits for a tx task that only the same single thread
+    could run.  So the router drops ``ZENOH_RUNTIME`` (which the container
+    image sets for everyone) and uses ``$SWARM_ROUTER_ZENOH_RUNTIME`` if
+    given, else Zenoh's default.  Effective only before the process's first
+    ``zenoh.open``.  Returns the layout the router will use (None: default).
+    """
+    env = os.environ if environ is None else environ
+    inherited = env.pop("ZENOH_RUNTIME", None)
+    wanted = env.get(ROUTER_RUNTIME_ENV) or None
+    if wanted:
+        env["ZENOH_RUNTIME"] = wanted
+    if inherited and inherited != wanted:
+        log.info("router ignores ZENOH_RUNTIME=%r (app-process layout); using %s",
+                 inherited, repr(wanted) if wanted else "the default runtime")
+    return wanted
 
 
 def config_text(name: str) -> str:
@@ -114,11 +144,13 @@ def run_router(listen: list[str], *, secure_dir: Path | None = None, run: str | 
     ``secure_dir``: a ``router/`` folder from ``swarm keys`` (``users.txt``
     and ``acl.json``); ``run`` and ``n_agents`` regenerate the ACL instead of
     reading ``acl.json``.  Signal handlers are installed only when called
-    from the main thread, and restored on return.
+    from the main thread, and restored on return.  ``ZENOH_RUNTIME`` is
+    replaced first (see :func:`prepare_router_runtime`).
     """
     import zenoh
 
     cfg = router_zenoh_config(listen, secure_dir=secure_dir, run=run, n_agents=n_agents)
+    prepare_router_runtime()
     stop = stop_event if stop_event is not None else threading.Event()
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
