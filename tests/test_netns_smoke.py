@@ -147,3 +147,20 @@ def test_harness_validates_names():
         with hosts([]):
             pass
 
+
+
+@pytest.mark.netns
+def test_leftovers_of_dead_processes_are_removed():
+    reason = netns_unavailable()
+    if reason:
+        pytest.skip(reason)
+    from netns import cleanup_leftovers, list_namespaces
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = f"swnt{dead.pid}-stale"
+    subprocess.run(["ip", "netns", "add", stale], check=True)
+    try:
+        assert stale in cleanup_leftovers()
+        assert stale not in list_namespaces()
+    finally:
+        subprocess.run(["ip", "netns", "del", stale], capture_output=True)

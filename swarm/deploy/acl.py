@@ -23,9 +23,13 @@ dropped silently at the router, a denied query gets no reply, a denied
 declaration is simply not propagated: nothing fails on the sender's side.
 
 Which ``messages``/``flows`` each capability needs was established against
-eclipse-zenoh 1.10.2 by ablation (``tests/test_acl.py``): every rule this
-module emits is necessary for some legitimate flow, and the rogue checks
-show what it keeps out.  See :data:`CAPABILITIES` for the mapping.
+eclipse-zenoh 1.10.2 by ablation (``tests/test_acl.py``): removing any one
+message from any rule this module emits stops the legitimate flow it is
+stated to enable, and the rogue checks show what the whole keeps out.  See
+:data:`CAPABILITIES` for the mapping.  Declarations (subscribers,
+queryables, liveliness) are matched by *inclusion*: a declared key
+expression must lie inside a rule's key, so ``swarm/<run>/**`` subscriptions
+are denied to everyone (see :func:`subscriber_patterns`).
 """
 
 from __future__ import annotations
@@ -75,9 +79,10 @@ def _rule(rule_id: str, flows: list[str], messages: list[str], keys: list[str]) 
 #: ``publish``: the put arrives (ingress put), and the router may tell the
 #: publisher about matching subscribers (egress declare_subscriber) — without
 #: that a *declared* publisher (``Session.declare_publisher``, which
-#: ZenohTransport uses) sends nothing, while ``Session.put`` still works.
-#: Delivery to a subscriber is the subscriber's ``subscribe`` capability.
-#: ``subscribe``: the declaration arrives (ingress declare_subscriber).
+#: ZenohTransport uses) sends a few samples before it learns, then nothing,
+#: while ``Session.put`` still works.  Delivery to a subscriber is the
+#: subscriber's ``subscribe`` capability: the declaration arrives (ingress
+#: declare_subscriber) and samples are forwarded to it (egress put).
 #: ``query``: the query arrives (ingress query) and its replies are sent back
 #: to the querier (egress reply).  ``answer``: the queryable declaration
 #: arrives (ingress declare_queryable), queries are forwarded to it (egress
