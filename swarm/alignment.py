@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["kabsch", "apply_transform", "align", "rmsd"]
+__all__ = ["kabsch", "apply_transform", "align", "rmsd", "formation_from_distances"]
 
 # Below this Frobenius norm (relative to the point spread) the cross-covariance
 # is treated as zero: the rotation is undetermined and the identity is used.
@@ -173,3 +173,83 @@ def rmsd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Root-mean-square distance between corresponding points of (..., N, D) arrays."""
     diff = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
     return np.sqrt(np.mean(np.sum(diff * diff, axis=-1), axis=-1))
+
+
+def formation_from_distances(
+    n: int,
+    d: int,
+    edges: np.ndarray,
+    desired: np.ndarray,
+    *,
+    init: np.ndarray | None = None,
+    iters: int = 500,
+    tol: float = 1e-10,
+    seed: int = 0,
+) -> np.ndarray:
+    """Points whose edge lengths best match the desired distances (weighted SMACOF).
+
+    Minimises the stress Σ_(i,j)∈E (‖x_i − x_j‖ − δ̃_ij)² by Guttman
+    transforms (de Leeuw's majorisation), for when only the distances of a
+    formation are known.  For a rigid graph the result is the target
+    formation up to a rigid motion (and a reflection); a local minimum is
+    possible from a poor start, so pass a good ``init`` (e.g. the final
+    positions of a converged run).
+
+    Parameters
+    ----------
+    n, d:
+        Number of points and dimension.
+    edges:
+        (M, 2) int array of index pairs.
+    desired:
+        (M,) desired distances [m].
+    init:
+        (n, d) starting points; default a seeded random spread of the right size.
+    iters, tol:
+        Iteration limit and relative stress change to stop at.
+    seed:
+        Seed of the default start.
+
+    Returns
+    -------
+    (n, d) array of points, centred at the origin.
+    """
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    desired = np.asarray(desired, dtype=float).reshape(-1)
+    if len(edges) != len(desired):
+        raise ValueError("edges and desired distances differ in length")
+    if init is None:
+        scale = float(np.mean(desired)) if len(desired) else 1.0
+        x = np.random.default_rng(seed).normal(scale=scale, size=(n, d))
+    else:
+        x = np.array(init, dtype=float).reshape(n, d)
+    if len(edges) == 0 or n < 2:
+        return x - x.mean(axis=0)
+    i, j = edges[:, 0], edges[:, 1]
+    w = np.zeros((n, n))
+    np.add.at(w, (i, j), 1.0)
+    np.add.at(w, (j, i), 1.0)
+    delta = np.zeros((n, n))
+    delta[i, j] = desired
+    delta[j, i] = desired
+    v = np.diag(w.sum(axis=1)) - w
+    v_pinv = np.linalg.pinv(v)
+
+    def stress(y: np.ndarray) -> float:
+        dist = np.linalg.norm(y[i] - y[j], axis=1)
+        return float(np.sum((dist - desired) ** 2))
+
+    s_old = stress(x)
+    for _ in range(int(iters)):
+        diff = x[:, None, :] - x[None, :, :]
+        dist = np.sqrt(np.einsum("abk,abk->ab", diff, diff))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            b = np.where(dist > 0, -w * delta / dist, 0.0)
+        b[np.diag_indices(n)] = 0.0
+        b[np.diag_indices(n)] = -b.sum(axis=1)
+        x = v_pinv @ (b @ x)
+        s_new = stress(x)
+        if s_old - s_new <= tol * max(s_old, 1e-300):
+            break
+        s_old = s_new
+    return x - x.mean(axis=0)

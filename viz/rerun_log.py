@@ -1,0 +1,1227 @@
+"""Rerun logging of swarm runs: live from the world process, or offline from arrays.
+
+Two entry points write the *same* entities, so a simulated and an emulated run
+open side by side:
+
+* :class:`RunLogger` — live, one :meth:`RunLogger.log_tick` per tick from the
+  world's loop.  Ticks are buffered and sent column-wise (one chunk per
+  entity, as ``rr.send_columns`` builds) every ``batch_ticks`` ticks or
+  ``flush_interval`` seconds, whichever comes first.
+* :func:`log_run` — offline: reads ``trajectory.npz`` and ``summary.json``
+  (schema in :mod:`swarm.results`) and writes ``DIR/recording.rrd``, all
+  ticks of an entity in one column-wise chunk (the reference simulator calls
+  it after ``swarm simulate``).
+
+Each logger owns a dedicated ``rr.RecordingStream`` (never the global one),
+so several runs in one process never mix.  ``rerun`` is imported lazily:
+``import viz`` or ``from viz.rerun_log import RunMeta`` does not load it.
+
+Timelines
+---------
+``tick`` (sequence, k), ``sim_time`` (duration, t_k = k·dt [s]) and, in
+realtime mode, ``wall_time`` (timestamp, the wall clock of the world).
+
+Entity paths
+------------
+================================  ================  ================================================
+path                              archetype         content (one row per tick unless noted)
+================================  ================  ================================================
+``world/arena``                   Boxes2D/3D        arena bounds (static; only when known)
+``world/robots``                  Points2D/3D       robot bodies: (x, y) of the pose for unicycles,
+                                                    p_i for single integrators; radius = footprint,
+                                                    labels = agent ids, colour per agent (grey:
+                                                    dead/absent, light blue: frozen; colours logged
+                                                    at changes)
+``world/robots/heading``          Arrows2D          unicycle headings θ_i (unicycles only)
+``world/controlled_points``       Points2D/3D       controlled points p_i
+``world/trails``                  LineStrips2D/3D   segment p_i(t_{k−1}) → p_i(t_k); the blueprint
+                                                    shows a window of ticks, i.e. trails
+``world/graph``                   LineStrips2D/3D   one segment per edge (i, j), coloured by its
+                                                    distance error |D_ij| = |δ_ij² − δ̃_ij²|
+                                                    relative to δ̃_ij² (green 0 → yellow → red at
+                                                    ``edge_error_scale``)
+``world/target``                  Points2D/3D       target formation placed by best-fit rigid
+                                                    alignment (Procrustes, reflections allowed) onto
+                                                    the current p of the live agents
+``world/target/edges``            LineStrips2D/3D   the target formation's edges
+``world/events/trigger``          Points2D/Boxes3D  τ¹ events of tick k at the robot: a yellow rim
+                                                    (2-D) or wire cube (3-D)
+``world/events/cbf``              Points2D/Boxes3D  τ² events of tick k (red)
+``world/cbf_active``              Points2D/Boxes3D  robots whose CBF-QP is active at tick k (applied
+                                                    input ≠ ū_i; magenta)
+``world/faults/messages``         LineStrips2D/3D   dropped (red) / delayed (orange) messages as
+                                                    sender → receiver segments (fault runs; rows at
+                                                    ticks with fault information)
+``metrics/F``                     Scalars           F(t_k) [m²]
+``metrics/min_dist``              Scalars           min pairwise distance of p [m]
+``metrics/tau1``,                 Scalars           τ¹ and τ² so far: events up to tick k averaged
+``metrics/tau2``                                    over agents (ends at the summary's values)
+``metrics/messages/dropped``,     Scalars           cumulative dropped / delayed messages (fault
+``metrics/messages/delayed``                        runs)
+``agents/{i}/u_bar_norm``         Scalars           ‖ū_i‖ [m/s]
+``agents/{i}/e_norm``             Scalars           ‖e_i‖ [m]
+``agents/{i}/threshold``          Scalars           trigger threshold min_j (√(β_i+1) − 1)·δ_ij [m]
+``agents/{i}/trigger_lhs``        Scalars           max_j ‖e_j − e_i‖ [m] (when given)
+``agents/{i}/state``              StateChange       alive / frozen / dead / restarted / absent
+                                                    (fault runs; rows at changes)
+``log/faults``                    TextLog           one line per fault event / state change
+================================  ================  ================================================
+
+Fault information passed to :meth:`RunLogger.log_tick` (both optional, one
+list per tick, ``None`` when there is none):
+
+* ``faults``: dicts ``{"kind": "drop" | "delay" | "duplicate" | "reorder",
+  "channel": str, "src": int, "dst": int | None, "seq": int, "delay": number}``
+  — the entries of ``FaultyTransport.fault_log()`` (``action``, ``sender``,
+  ``receiver``, ``delay_ticks`` / ``delay_ms``, ``reasons``) are accepted as
+  they are.  Actions starting with "drop" count as dropped, "delay…" and
+  "…reorder…" as delayed; a sender/receiver that is not an agent id (the
+  world) draws no segment.
+* ``states``: dicts ``{"agent": int, "state": "alive" | "frozen" | "dead" |
+  "restarted", "reason": str}`` (``i`` / ``id`` accepted for ``agent``).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+APPLICATION_PREFIX = "swarm"
+RECORDING_NAME = "recording.rrd"
+#: Offset of the controlled point from the wheel axle centre [m] (DESIGN.md).
+DIFFEO_L = 0.05
+
+# Colours (RGBA).  Markers are opaque: the viewer draws translucent objects
+# after opaque ones whatever their draw order (and translucent 3-D points
+# render dark), so in 2-D event markers are discs behind the robot (coloured
+# rims) and in 3-D wire cubes around it.
+_TRIGGER_RGBA = (255, 200, 0, 255)
+_CBF_EVENT_RGBA = (230, 40, 40, 255)
+_CBF_ACTIVE_RGBA = (200, 60, 255, 255)
+_TARGET_RGBA = (200, 200, 200, 255)
+_TARGET_EDGE_RGBA = (185, 185, 185, 255)
+_CTRL_POINT_RGBA = (20, 20, 20, 255)
+_ARENA_RGBA = (60, 60, 60, 255)
+_DROP_RGBA = (230, 30, 30, 255)
+_DELAY_RGBA = (255, 140, 0, 255)
+_DUP_RGBA = (30, 120, 230, 255)
+_STATE_RGBA = {
+    "alive": None,  # the agent's own colour
+    "restarted": None,
+    "frozen": (140, 190, 255, 255),
+    "dead": (130, 130, 130, 255),
+    "absent": (170, 170, 170, 255),
+}
+_STATE_LANE_RGBA = {
+    "alive": 0x4CAF50FF, "restarted": 0x2196F3FF, "frozen": 0x90CAF9FF,
+    "dead": 0x616161FF, "absent": 0xBDBDBDFF,
+}
+_TAB10 = np.array([
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+], dtype=np.uint8)
+
+_rr_mod = None
+
+
+def _rr():
+    """The ``rerun`` module, imported on first use."""
+    global _rr_mod
+    if _rr_mod is None:
+        import rerun
+
+        _rr_mod = rerun
+    return _rr_mod
+
+
+# --------------------------------------------------------------------------- metadata
+
+
+@dataclass
+class RunMeta:
+    """What the logger needs to know about a run besides its per-tick arrays.
+
+    Attributes
+    ----------
+    scenario:
+        Scenario name.
+    run_id:
+        Identifier of the run (the run directory's name, typically).
+    N, D:
+        Number of agents and spatial dimension (2 or 3).
+    plant:
+        ``"unicycle"`` or ``"single_integrator"``.
+    dt:
+        Base step [s].
+    edges:
+        (M, 2) int array of graph edges (i < j).
+    desired:
+        (M,) desired distances δ̃_ij [m].
+    target:
+        (N, D) target formation points [m], in any placement (it is aligned
+        to the robots by Procrustes), or None to reconstruct it from the
+        desired distances (:func:`swarm.alignment.formation_from_distances`).
+    footprint_radius:
+        Robot footprint radius [m] (Robotarium GRITSbot: 0.055).
+    arena:
+        ``((xmin, xmax), (ymin, ymax)[, (zmin, zmax)])`` [m] or None.
+    mode:
+        ``"reference"``, ``"lockstep"`` or ``"realtime"``.
+    """
+
+    scenario: str
+    run_id: str
+    N: int
+    D: int
+    plant: str
+    dt: float
+    edges: np.ndarray
+    desired: np.ndarray
+    target: np.ndarray | None = None
+    footprint_radius: float = 0.055
+    arena: Sequence[Sequence[float]] | None = None
+    mode: str = "reference"
+
+    def __post_init__(self) -> None:
+        self.N = int(self.N)
+        self.D = int(self.D)
+        self.dt = float(self.dt)
+        if self.D not in (2, 3):
+            raise ValueError(f"D must be 2 or 3, got {self.D}")
+        if self.plant not in ("unicycle", "single_integrator"):
+            raise ValueError(f"plant must be 'unicycle' or 'single_integrator', got {self.plant!r}")
+        if self.plant == "unicycle" and self.D != 2:
+            raise ValueError("unicycles are planar (D = 2)")
+        self.edges = np.asarray(self.edges, dtype=np.int64).reshape(-1, 2)
+        self.desired = np.asarray(self.desired, dtype=float).reshape(-1)
+        if len(self.desired) != len(self.edges):
+            raise ValueError(f"{len(self.edges)} edges but {len(self.desired)} desired distances")
+        if self.edges.size and (self.edges.min() < 0 or self.edges.max() >= self.N):
+            raise ValueError("edge endpoints must be agent ids 0..N-1")
+        if self.target is not None:
+            self.target = np.asarray(self.target, dtype=float)
+            if self.target.shape != (self.N, self.D):
+                raise ValueError(f"target must be (N, D) = {(self.N, self.D)}, got {self.target.shape}")
+
+    @property
+    def application_id(self) -> str:
+        """Rerun application id: runs of one scenario share it (and its blueprint)."""
+        safe = re.sub(r"[^A-Za-z0-9_-]+", "_", self.scenario).strip("_") or "run"
+        return f"{APPLICATION_PREFIX}-{safe}"
+
+    @property
+    def recording_name(self) -> str:
+        return f"{self.scenario} · {self.mode} · {self.run_id}"
+
+    @classmethod
+    def from_run(cls, run_dir: str | Path, summary: Mapping[str, Any] | None = None,
+                 traj: Mapping[str, np.ndarray] | None = None) -> "RunMeta":
+        """Metadata of a saved run, from ``summary.json`` and ``trajectory.npz``.
+
+        Optional summary keys used when present: ``run_id``, ``plant``,
+        ``target`` (N×D), ``footprint_radius``, ``arena``.  Otherwise the
+        plant is inferred from the pose width (3 with D = 2: unicycle) and
+        the target formation is reconstructed from the desired distances,
+        starting from the last positions.
+        """
+        from swarm import results
+
+        run_dir = Path(run_dir)
+        summary = results.read_summary(run_dir) if summary is None else summary
+        traj = results.read_trajectory(run_dir) if traj is None else traj
+        p = np.asarray(traj["p"])
+        n, d = int(p.shape[1]), int(p.shape[2])
+        pose_w = int(np.asarray(traj["pose"]).shape[2])
+        plant = summary.get("plant") or ("unicycle" if (d == 2 and pose_w == 3) else "single_integrator")
+        target = summary.get("target")
+        if target is None and isinstance(summary.get("formation"), Mapping):
+            target = summary["formation"].get("points")
+        if target is not None:
+            target = np.asarray(target, dtype=float)
+            if target.shape != (n, d):
+                target = None
+        return cls(
+            scenario=str(summary.get("scenario", run_dir.name)),
+            run_id=str(summary.get("run_id", run_dir.name)),
+            N=n, D=d, plant=plant, dt=float(summary.get("dt", 1.0)),
+            edges=np.asarray(traj["edges"]), desired=np.asarray(traj["desired"]),
+            target=target,
+            footprint_radius=float(summary.get("footprint_radius", 0.055)),
+            arena=summary.get("arena"),
+            mode=str(summary.get("mode", "reference")),
+        )
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def agent_colors(n: int) -> np.ndarray:
+    """(n, 4) uint8 RGBA: tab10 for up to 10 agents, a golden-angle hue walk beyond."""
+    if n <= len(_TAB10):
+        rgb = _TAB10[:n]
+    else:
+        h = (np.arange(n) * 0.618033988749895) % 1.0
+        s, v = 0.65, 0.9
+        i = np.floor(h * 6).astype(int) % 6
+        f = h * 6 - np.floor(h * 6)
+        pp, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
+        table = np.stack([
+            np.stack([np.full(n, v), t, np.full(n, pp)], -1),
+            np.stack([q, np.full(n, v), np.full(n, pp)], -1),
+            np.stack([np.full(n, pp), np.full(n, v), t], -1),
+            np.stack([np.full(n, pp), q, np.full(n, v)], -1),
+            np.stack([t, np.full(n, pp), np.full(n, v)], -1),
+            np.stack([np.full(n, v), np.full(n, pp), q], -1),
+        ])
+        rgb = (table[i, np.arange(n)] * 255).astype(np.uint8)
+    return np.concatenate([rgb, np.full((n, 1), 255, np.uint8)], axis=1)
+
+
+def edge_error_colors(abs_d: np.ndarray, desired: np.ndarray, scale: float) -> np.ndarray:
+    """RGBA (…, M, 4) for edge errors |D_ij| (…, M) relative to δ̃_ij²: green → yellow → red.
+
+    ``scale`` is the relative error |D_ij| / δ̃_ij² drawn fully red.
+    """
+    ref = np.maximum(np.asarray(desired, float) ** 2, 1e-12)
+    x = np.clip(abs_d / (ref * scale), 0.0, 1.0)
+    r = np.clip(2 * x, 0, 1)
+    g = np.clip(2 - 2 * x, 0, 1)
+    rgb = np.stack([40 + 200 * r, 40 + 150 * g, 40 + 0 * x], axis=-1)
+    out = np.empty(abs_d.shape + (4,), np.uint8)
+    out[..., :3] = rgb.astype(np.uint8)
+    out[..., 3] = 255
+    return out
+
+
+def _min_pairwise(p: np.ndarray) -> np.ndarray:
+    """Min pairwise distance of (B, N, D) points → (B,)."""
+    n = p.shape[1]
+    if n < 2:
+        return np.full(p.shape[0], np.inf)
+    diff = p[:, :, None, :] - p[:, None, :, :]
+    dist = np.sqrt(np.einsum("bijd,bijd->bij", diff, diff))
+    iu = np.triu_indices(n, 1)
+    return dist[:, iu[0], iu[1]].min(axis=1)
+
+
+def _get(d: Mapping[str, Any], *keys: str, default: Any = None) -> Any:
+    for k in keys:
+        if k in d and d[k] is not None:
+            return d[k]
+    return default
+
+
+def _as_agent(x: Any, n: int) -> int | None:
+    """``x`` as an agent id in 0..n-1, else None (e.g. the world, or missing)."""
+    try:
+        i = int(x)
+    except (TypeError, ValueError):
+        return None
+    return i if 0 <= i < n else None
+
+
+def _fault_kind(f: Mapping[str, Any]) -> str:
+    """``"drop"``, ``"delay"`` or another kind (duplicate, reject, …) of a fault dict."""
+    kind = str(_get(f, "kind", "type", "action", default="fault")).lower()
+    if kind.startswith("drop"):
+        return "drop"
+    if kind.startswith("delay") or "reorder" in kind:
+        return "delay"
+    return kind
+
+
+def _fault_text(f: Mapping[str, Any]) -> tuple[str, str]:
+    kind = str(_get(f, "kind", "type", "action", default="fault"))
+    parts = [kind]
+    ch = _get(f, "channel")
+    if ch is not None:
+        parts.append(f"{ch}")
+    src, dst = _get(f, "src", "sender"), _get(f, "dst", "receiver")
+    if src is not None or dst is not None:
+        parts.append(f"{src if src is not None else '?'}→{dst if dst is not None else '*'}")
+    seq = _get(f, "seq")
+    if seq is not None:
+        parts.append(f"seq {seq}")
+    delay = _get(f, "delay", "delay_ticks", "delay_ms")
+    if delay:
+        unit = " ms" if _get(f, "delay", "delay_ticks") is None and "delay_ms" in f else ""
+        parts.append(f"delay {delay}{unit}")
+    reasons = _get(f, "reasons")
+    if reasons:
+        parts.append(f"({', '.join(map(str, reasons))})")
+    level = "WARN" if _fault_kind(f) == "drop" else "INFO"
+    return " ".join(parts), level
+
+
+# --------------------------------------------------------------------------- lean columns
+
+
+class _ArrowBatch:
+    """A ready-made Arrow array as an ``rr.ComponentBatchLike`` (the public batch protocol)."""
+
+    __slots__ = ("_desc", "_arr")
+
+    def __init__(self, desc: Any, arr: Any) -> None:
+        self._desc = desc
+        self._arr = arr
+
+    def component_descriptor(self) -> Any:
+        return self._desc
+
+    def as_arrow_array(self) -> Any:
+        return self._arr
+
+
+class _Lean:
+    """Builds ``rr.ComponentColumn``s straight from numpy, skipping the archetype layer.
+
+    rerun's archetype ``.columns()`` converters cost 40–300 µs a call in
+    Python (line strips are converted strip by strip); on the world's hot
+    path that was most of the logging cost.  Here the component descriptor
+    and Arrow type of each (archetype, field) are taken once from a
+    one-element reference built with the official ``Archetype.columns`` API,
+    and then data arrays are wrapped with that exact type (zero-copy where
+    numpy allows).  Only the fields listed in :data:`_SAMPLES` are supported.
+    """
+
+    _SAMPLES: dict[str, Any] = {
+        "Scalars.scalars": [0.0],
+        "Points2D.positions": [[0.0, 0.0]], "Points3D.positions": [[0.0, 0.0, 0.0]],
+        "Points2D.colors": [[0, 0, 0, 255]], "Points3D.colors": [[0, 0, 0, 255]],
+        "LineStrips2D.strips": [[[0.0, 0.0], [1.0, 1.0]]],
+        "LineStrips3D.strips": [[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]],
+        "LineStrips2D.colors": [[0, 0, 0, 255]], "LineStrips3D.colors": [[0, 0, 0, 255]],
+        "Arrows2D.vectors": [[1.0, 0.0]], "Arrows2D.origins": [[0.0, 0.0]],
+        "Boxes3D.centers": [[0.0, 0.0, 0.0]],
+    }
+
+    def __init__(self) -> None:
+        self._ref: dict[str, tuple[Any, Any]] = {}
+
+    def _reference(self, key: str) -> tuple[Any, Any]:
+        ref = self._ref.get(key)
+        if ref is None:
+            rr = _rr()
+            arch, fld = key.split(".")
+            kwargs = {fld: self._SAMPLES[key]}
+            if arch == "Arrows2D" and fld != "vectors":
+                kwargs["vectors"] = self._SAMPLES["Arrows2D.vectors"]
+            if arch == "Boxes3D":
+                kwargs["half_sizes"] = [[1.0, 1.0, 1.0]]
+            for col in getattr(rr, arch).columns(**kwargs):
+                desc = col.component_descriptor()
+                if desc.component == f"{arch}:{fld}":
+                    ref = (desc, col.component_batch.as_arrow_array().type)
+                    break
+            else:  # pragma: no cover - would mean an incompatible rerun-sdk
+                raise RuntimeError(f"rerun has no component {arch}:{fld}")
+            self._ref[key] = ref
+        return ref
+
+    @staticmethod
+    def _offsets(lengths: np.ndarray) -> np.ndarray:
+        off = np.zeros(len(lengths) + 1, np.int32)
+        np.cumsum(lengths, out=off[1:])
+        return off
+
+    def column(self, key: str, data: np.ndarray, lengths: np.ndarray | None = None) -> Any:
+        """A column for ``Archetype.field`` (e.g. ``"Points2D.positions"``).
+
+        ``data`` holds all instances of all rows, in row order: (I,) scalars,
+        (I, D) vectors, (I, 4) uint8 RGBA colours or (I, 2, D) two-point line
+        strips; ``lengths`` (R,) instances per row (default: one per row).
+        """
+        import pyarrow as pa
+
+        rr = _rr()
+        desc, typ = self._reference(key)
+        fld = key.split(".")[1]
+        if fld == "scalars":
+            arr = pa.array(np.ascontiguousarray(data, dtype=np.float64), type=typ)
+        elif fld == "colors":
+            c = np.asarray(data, dtype=np.uint32).reshape(-1, 4)
+            packed = (c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | c[:, 3]
+            arr = pa.array(packed.astype(np.uint32), type=typ)
+        elif fld == "strips":
+            pts = np.ascontiguousarray(data, dtype=np.float32)
+            nstrips, npts, dim = pts.shape
+            values = pa.FixedSizeListArray.from_arrays(pa.array(pts.reshape(-1)), type=typ.value_type)
+            offs = pa.array(np.arange(0, (nstrips + 1) * npts, npts, dtype=np.int32))
+            arr = pa.ListArray.from_arrays(offs, values, type=typ)
+        else:
+            v = np.ascontiguousarray(data, dtype=np.float32)
+            arr = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), type=typ)
+        n_inst = len(arr)
+        if lengths is None:
+            offsets = np.arange(n_inst + 1, dtype=np.int32)
+        else:
+            offsets = self._offsets(np.asarray(lengths))
+            if offsets[-1] != n_inst:
+                raise ValueError(f"{key}: lengths add up to {offsets[-1]}, data has {n_inst}")
+        return rr.ComponentColumn(desc, _ArrowBatch(desc, arr), offsets=offsets)
+
+
+# --------------------------------------------------------------------------- the writer
+
+
+@dataclass
+class _Batch:
+    """B consecutive ticks of per-tick data (arrays stacked over ticks)."""
+
+    k: np.ndarray                 # (B,) int
+    t: np.ndarray                 # (B,) [s]
+    p: np.ndarray                 # (B, N, D)
+    pose: np.ndarray              # (B, N, P)
+    triggered: np.ndarray         # (B, N) bool
+    cbf_event: np.ndarray         # (B, N) bool
+    qp_active: np.ndarray         # (B, N) bool
+    u_bar_norm: np.ndarray        # (B, N)
+    e_norm: np.ndarray            # (B, N)
+    threshold: np.ndarray         # (B, N)
+    F: np.ndarray                 # (B,)
+    trigger_lhs: np.ndarray | None = None   # (B, N)
+    min_dist: np.ndarray | None = None      # (B,)
+    wall: np.ndarray | None = None          # (B,) [s since epoch]
+    faults: list[list[Mapping[str, Any]] | None] | None = None   # per tick
+    states: list[list[Mapping[str, Any]] | None] | None = None   # per tick
+
+
+@dataclass
+class _Options:
+    edge_error_scale: float = 0.5
+    target_reflection: bool = True
+    show_labels: bool | None = None
+    trail_ticks: int = 150
+    event_ticks: int = 4
+
+
+class _Writer:
+    """Turns batches of ticks into ``send_columns`` calls on one recording stream."""
+
+    def __init__(self, rec: Any, meta: RunMeta, opts: _Options, *, wall_clock: bool) -> None:
+        self.rec = rec
+        self.meta = meta
+        self.opts = opts
+        self.wall_clock = wall_clock
+        n = meta.N
+        self.colors = agent_colors(n)
+        self.state = ["alive"] * n
+        self.states_started = False
+        self.first_tick: int | None = None
+        self.prev_p: np.ndarray | None = None
+        self.tau1 = np.zeros(n, np.int64)
+        self.tau2 = np.zeros(n, np.int64)
+        self.dropped = 0
+        self.delayed = 0
+        self.has_lhs = False
+        self.target = meta.target
+        self.ticks_written = 0
+        self.lean = _Lean()
+        self.chunked = True
+
+    # ---- static part ------------------------------------------------------
+
+    def write_static(self) -> None:
+        rr = _rr()
+        m, rec = self.meta, self.rec
+        n, fp = m.N, m.footprint_radius
+        pts = rr.Points3D if m.D == 3 else rr.Points2D
+        strips = rr.LineStrips3D if m.D == 3 else rr.LineStrips2D
+        show = self.opts.show_labels if self.opts.show_labels is not None else n <= 30
+        labels = [str(i) for i in range(n)]
+        rec.send_recording_name(m.recording_name)
+        rec.send_property("run", rr.AnyValues(
+            scenario=m.scenario, run_id=m.run_id, N=n, D=m.D, plant=m.plant, dt=m.dt, mode=m.mode,
+            footprint_radius=fp, edges=int(len(m.edges))))
+        if m.arena is not None:
+            try:
+                bounds = np.asarray(m.arena, float).reshape(-1, 2)
+                lo, hi = bounds[:, 0], bounds[:, 1]
+                if m.D == 2 and len(lo) >= 2:
+                    rec.log("world/arena", rr.Boxes2D(mins=[lo[:2]], sizes=[(hi - lo)[:2]],
+                                                      colors=[_ARENA_RGBA], radii=-1.0,
+                                                      draw_order=1.0), static=True)
+                elif m.D == 3 and len(lo) >= 3:
+                    rec.log("world/arena", rr.Boxes3D(centers=[(lo + hi)[:3] / 2],
+                                                      half_sizes=[(hi - lo)[:3] / 2],
+                                                      colors=[_ARENA_RGBA], radii=-1.0), static=True)
+            except (TypeError, ValueError):
+                log.warning("ignoring arena bounds %r (want ((xmin, xmax), (ymin, ymax)[, (zmin, zmax)]))",
+                            m.arena)
+        extra2d = (lambda z: {"draw_order": z}) if m.D == 2 else (lambda z: {})
+        rec.log("world/robots", pts.from_fields(radii=fp, labels=labels, show_labels=show,
+                                                **extra2d(30.0)), static=True)
+        if m.plant == "unicycle":
+            rec.log("world/robots/heading", rr.Arrows2D.from_fields(
+                colors=[_CTRL_POINT_RGBA], radii=-1.5, draw_order=35.0), static=True)
+        rec.log("world/controlled_points", pts.from_fields(
+            radii=max(fp * 0.18, 0.004), colors=[_CTRL_POINT_RGBA], **extra2d(40.0)), static=True)
+        rec.log("world/trails", strips.from_fields(colors=self.colors, radii=-1.2, **extra2d(10.0)),
+                static=True)
+        rec.log("world/graph", strips.from_fields(radii=-1.5, **extra2d(20.0)), static=True)
+        rec.log("world/target", pts.from_fields(radii=fp * 0.8, colors=[_TARGET_RGBA], **extra2d(5.0)),
+                static=True)
+        rec.log("world/target/edges", strips.from_fields(colors=[_TARGET_EDGE_RGBA], radii=-1.0,
+                                                         **extra2d(4.0)), static=True)
+        for path, rgba, size, z in (("world/events/trigger", _TRIGGER_RGBA, 1.9, 25.0),
+                                    ("world/events/cbf", _CBF_EVENT_RGBA, 1.6, 26.0),
+                                    ("world/cbf_active", _CBF_ACTIVE_RGBA, 1.35, 27.0)):
+            if m.D == 2:   # an opaque disc behind the robot: a coloured rim
+                rec.log(path, rr.Points2D.from_fields(radii=fp * size, colors=[rgba], draw_order=z),
+                        static=True)
+            else:          # a wire cube around the robot (translucent spheres render dark)
+                h = fp * (size + 0.3)
+                rec.log(path, rr.Boxes3D.from_fields(half_sizes=[(h, h, h)], colors=[rgba],
+                                                     fill_mode="MajorWireframe", radii=-1.5), static=True)
+        rec.log("world/faults/messages", strips.from_fields(radii=-2.5, **extra2d(50.0)), static=True)
+        rec.log("metrics/F", rr.SeriesLines(names="F(t)", colors=[(31, 119, 180)], widths=2), static=True)
+        rec.log("metrics/min_dist", rr.SeriesLines(names="min distance", colors=[(214, 39, 40)]),
+                static=True)
+        rec.log("metrics/tau1", rr.SeriesLines(names="τ¹", colors=[(255, 160, 0)]), static=True)
+        rec.log("metrics/tau2", rr.SeriesLines(names="τ²", colors=[(200, 60, 255)]), static=True)
+        rec.log("metrics/messages/dropped", rr.SeriesLines(names="dropped", colors=[_DROP_RGBA[:3]]),
+                static=True)
+        rec.log("metrics/messages/delayed", rr.SeriesLines(names="delayed", colors=[_DELAY_RGBA[:3]]),
+                static=True)
+        cfg = rr.StateConfiguration(values=list(_STATE_LANE_RGBA),
+                                    colors=list(_STATE_LANE_RGBA.values()))
+        for i in range(n):
+            c = self.colors[i, :3]
+            rec.log(f"agents/{i}/u_bar_norm", rr.SeriesLines(names=f"‖ū_{i}‖", colors=[c]), static=True)
+            rec.log(f"agents/{i}/e_norm", rr.SeriesLines(names=f"‖e_{i}‖", colors=[c], widths=1.5),
+                    static=True)
+            rec.log(f"agents/{i}/threshold", rr.SeriesLines(names=f"threshold_{i}",
+                                                            colors=[(255, 0, 255)], widths=2), static=True)
+            rec.log(f"agents/{i}/trigger_lhs", rr.SeriesLines(names=f"max‖e_j−e_{i}‖",
+                                                              colors=[(20, 20, 20)]), static=True)
+            rec.log(f"agents/{i}/state", cfg, static=True)
+
+    # ---- per batch -------------------------------------------------------
+
+    def _indexes(self, b: _Batch, sel: np.ndarray | None = None) -> list[Any]:
+        rr = _rr()
+        k, t = b.k, b.t
+        wall = b.wall
+        if sel is not None:
+            k, t = k[sel], t[sel]
+            wall = wall[sel] if wall is not None else None
+        idx = [rr.TimeColumn("tick", sequence=k), rr.TimeColumn("sim_time", duration=t)]
+        if self.wall_clock and wall is not None:
+            idx.append(rr.TimeColumn("wall_time", timestamp=wall))
+        return idx
+
+    def _ensure_target(self, p0: np.ndarray) -> np.ndarray | None:
+        if self.target is None and len(self.meta.edges):
+            from swarm.alignment import formation_from_distances
+
+            self.target = formation_from_distances(self.meta.N, self.meta.D, self.meta.edges,
+                                                   self.meta.desired, init=p0)
+        return self.target
+
+    def write(self, b: _Batch) -> None:
+        m, col = self.meta, self.lean
+        n, d, bsz = m.N, m.D, len(b.k)
+        if bsz == 0:
+            return
+        pending: list[tuple[str, list, list]] = []
+
+        def send(path: str, indexes: list, columns: list) -> None:
+            pending.append((path, indexes, columns))
+
+        if self.first_tick is None:
+            self.first_tick = int(b.k[0])
+        P = "Points3D" if d == 3 else "Points2D"
+        L = "LineStrips3D" if d == 3 else "LineStrips2D"
+        idx = self._indexes(b)
+        full = np.full(bsz, n)
+        p = np.ascontiguousarray(b.p, dtype=np.float32)
+
+        # agent states first: they decide colours and alignment weights
+        state_rows = self._states(b)
+
+        # robots
+        body = p if m.plant != "unicycle" else np.ascontiguousarray(b.pose[..., :2], dtype=np.float32)
+        send("world/robots", idx, [col.column(f"{P}.positions", body.reshape(-1, d), full)])
+        if state_rows is not None:
+            ticks_c, colors_c = state_rows
+            send("world/robots", [_rr().TimeColumn("tick", sequence=ticks_c)],
+                 [col.column(f"{P}.colors", np.concatenate(colors_c), np.full(len(ticks_c), n))])
+        if m.plant == "unicycle":
+            th = np.asarray(b.pose[..., 2], dtype=float)
+            vec = np.stack([np.cos(th), np.sin(th)], -1) * (2.2 * m.footprint_radius)
+            send("world/robots/heading", idx, [col.column("Arrows2D.origins", body.reshape(-1, 2), full),
+                                               col.column("Arrows2D.vectors", vec.reshape(-1, 2), full)])
+        send("world/controlled_points", idx, [col.column(f"{P}.positions", p.reshape(-1, d), full)])
+
+        # trails: one segment per agent per tick
+        prev = p[:1] if self.prev_p is None else self.prev_p[None]
+        seg = np.stack([np.concatenate([prev, p[:-1]], 0), p], axis=2)  # (B, N, 2, D)
+        self.prev_p = p[-1].copy()
+        send("world/trails", idx, [col.column(f"{L}.strips", seg.reshape(-1, 2, d), full)])
+
+        # graph, coloured by |D_ij|
+        e = m.edges
+        if len(e):
+            pi, pj = p[:, e[:, 0]], p[:, e[:, 1]]
+            dd = pi.astype(float) - pj
+            abs_d = np.abs(np.einsum("bmd,bmd->bm", dd, dd) - m.desired ** 2)
+            colors = edge_error_colors(abs_d, m.desired, self.opts.edge_error_scale)
+            mfull = np.full(bsz, len(e))
+            send("world/graph", idx, [col.column(f"{L}.strips", np.stack([pi, pj], 2).reshape(-1, 2, d), mfull),
+                                      col.column(f"{L}.colors", colors.reshape(-1, 4), mfull)])
+
+        # target formation aligned to the current positions
+        target = self._ensure_target(b.p[0])
+        if target is not None:
+            from swarm.alignment import align
+
+            aligned = align(target, b.p, allow_reflection=self.opts.target_reflection,
+                            weights=self._weights()).astype(np.float32)
+            send("world/target", idx, [col.column(f"{P}.positions", aligned.reshape(-1, d), full)])
+            if len(e):
+                tseg = np.stack([aligned[:, e[:, 0]], aligned[:, e[:, 1]]], 2)
+                send("world/target/edges", idx, [col.column(f"{L}.strips", tseg.reshape(-1, 2, d),
+                                                            np.full(bsz, len(e)))])
+
+        # events and CBF activity (rows every tick, possibly empty)
+        marker = "Points2D.positions" if d == 2 else "Boxes3D.centers"
+        for path, mask in (("world/events/trigger", b.triggered), ("world/events/cbf", b.cbf_event),
+                           ("world/cbf_active", b.qp_active)):
+            mask = np.asarray(mask, bool)
+            send(path, idx, [col.column(marker, p[mask].reshape(-1, d), mask.sum(1))])
+
+        # swarm metrics
+        send("metrics/F", idx, [col.column("Scalars.scalars", b.F)])
+        md = b.min_dist if b.min_dist is not None else _min_pairwise(np.asarray(b.p, float))
+        send("metrics/min_dist", idx, [col.column("Scalars.scalars", md)])
+        c1 = self.tau1 + np.cumsum(np.asarray(b.triggered, np.int64), 0)
+        c2 = self.tau2 + np.cumsum(np.asarray(b.cbf_event, np.int64), 0)
+        self.tau1, self.tau2 = c1[-1], c2[-1]
+        send("metrics/tau1", idx, [col.column("Scalars.scalars", c1.mean(1))])
+        send("metrics/tau2", idx, [col.column("Scalars.scalars", c2.mean(1))])
+
+        # per-agent series
+        series = [("u_bar_norm", b.u_bar_norm), ("e_norm", b.e_norm), ("threshold", b.threshold)]
+        if b.trigger_lhs is not None:
+            series.append(("trigger_lhs", b.trigger_lhs))
+        for name, arr in series:
+            arr = np.asarray(arr, dtype=np.float64).T.copy()   # (N, B): one contiguous row per agent
+            for i in range(n):
+                send(f"agents/{i}/{name}", idx, [col.column("Scalars.scalars", arr[i])])
+
+        self._faults(b)
+        self._send_all(pending)
+        self.ticks_written += bsz
+
+    def _send_all(self, pending: list[tuple[str, list, list]]) -> None:
+        """Send the batch's columns: one ``send_columns`` per entity, or (``chunked``)
+        the same columns as ``Chunk.from_columns`` chunks in a single ``send_chunks``."""
+        rr = _rr()
+        if self.chunked:
+            rr.send_chunks([rr.chunk.Chunk.from_columns(path, idx, cols) for path, idx, cols in pending],
+                           recording=self.rec)
+        else:
+            for path, idx, cols in pending:
+                self.rec.send_columns(path, idx, cols)
+
+    def _weights(self) -> np.ndarray | None:
+        live = np.array([s not in ("dead", "absent") for s in self.state], float)
+        if live.all() or not live.any():
+            return None
+        return live
+
+    def _states(self, b: _Batch) -> tuple[np.ndarray, list[np.ndarray]] | None:
+        """Log agent state changes; return robot colour rows (ticks, colours) to send."""
+        rr = _rr()
+        rows_t: list[int] = []
+        rows_c: list[np.ndarray] = []
+        if self.ticks_written == 0:
+            rows_t.append(int(b.k[0]))
+            rows_c.append(self._robot_colors())
+        if b.states is None or not any(b.states):
+            return (np.array(rows_t), rows_c) if rows_t else None
+        if not self.states_started:
+            self.states_started = True
+            for i in range(self.meta.N):
+                self.rec.send_columns(f"agents/{i}/state", [rr.TimeColumn("tick", sequence=[self.first_tick])],
+                                      rr.StateChange.columns(state=["alive"]))
+        per_agent: dict[int, tuple[list[int], list[str]]] = {}
+        texts_t: list[int] = []
+        texts: list[str] = []
+        levels: list[str] = []
+        for j, lst in enumerate(b.states):
+            if not lst:
+                continue
+            k = int(b.k[j])
+            changed = False
+            for s in lst:
+                i = _as_agent(_get(s, "agent", "i", "id"), self.meta.N)
+                st = str(_get(s, "state", default="alive"))
+                if i is None:
+                    continue
+                per_agent.setdefault(i, ([], []))
+                per_agent[i][0].append(k)
+                per_agent[i][1].append(st)
+                if self.state[i] != st:
+                    changed = True
+                    reason = _get(s, "reason")
+                    texts_t.append(k)
+                    texts.append(f"agent {i}: {self.state[i]} → {st}" + (f" ({reason})" if reason else ""))
+                    levels.append("INFO" if st in ("alive", "restarted") else "WARN")
+                self.state[i] = st
+            if changed:
+                rows_t.append(k)
+                rows_c.append(self._robot_colors())
+        for i, (ks, sts) in per_agent.items():
+            self.rec.send_columns(f"agents/{i}/state", [rr.TimeColumn("tick", sequence=ks)],
+                                  rr.StateChange.columns(state=sts))
+        if texts:
+            self.rec.send_columns("log/faults", [rr.TimeColumn("tick", sequence=texts_t)],
+                                  rr.TextLog.columns(text=texts, level=levels))
+        return (np.array(rows_t), rows_c) if rows_t else None
+
+    def _robot_colors(self) -> np.ndarray:
+        c = self.colors.copy()
+        for i, s in enumerate(self.state):
+            rgba = _STATE_RGBA.get(s)
+            if rgba is not None:
+                c[i] = rgba
+        return c
+
+    def _faults(self, b: _Batch) -> None:
+        if b.faults is None or all(f is None for f in b.faults):
+            return
+        rr = _rr()
+        m = self.meta
+        d = m.D
+        sel = np.array([f is not None for f in b.faults])
+        seg, col, lengths, dropped, delayed = [], [], [], [], []
+        texts_t: list[int] = []
+        texts: list[str] = []
+        levels: list[str] = []
+        for j in np.flatnonzero(sel):
+            cnt = 0
+            for f in b.faults[j] or ():
+                kind = _fault_kind(f)
+                if kind == "drop":
+                    self.dropped += 1
+                    rgba = _DROP_RGBA
+                elif kind == "delay":
+                    self.delayed += 1
+                    rgba = _DELAY_RGBA
+                else:
+                    rgba = _DUP_RGBA
+                src = _as_agent(_get(f, "src", "sender"), m.N)
+                dst = _as_agent(_get(f, "dst", "receiver"), m.N)
+                if src is not None and dst is not None and src != dst:
+                    seg.append(np.stack([b.p[j, src], b.p[j, dst]]))
+                    col.append(rgba)
+                    cnt += 1
+                text, level = _fault_text(f)
+                texts_t.append(int(b.k[j]))
+                texts.append(text)
+                levels.append(level)
+            lengths.append(cnt)
+            dropped.append(self.dropped)
+            delayed.append(self.delayed)
+        idx = self._indexes(b, sel)
+        segs = np.asarray(seg, np.float32).reshape(-1, 2, d)
+        cols = np.asarray(col, np.uint8).reshape(-1, 4)
+        L = "LineStrips3D" if d == 3 else "LineStrips2D"
+        self.rec.send_columns("world/faults/messages", idx,
+                              [self.lean.column(f"{L}.strips", segs, lengths),
+                               self.lean.column(f"{L}.colors", cols, lengths)])
+        self.rec.send_columns("metrics/messages/dropped", idx, [self.lean.column("Scalars.scalars", dropped)])
+        self.rec.send_columns("metrics/messages/delayed", idx, [self.lean.column("Scalars.scalars", delayed)])
+        if texts:
+            self.rec.send_columns("log/faults", [rr.TimeColumn("tick", sequence=texts_t)],
+                                  rr.TextLog.columns(text=texts, level=levels))
+
+
+# --------------------------------------------------------------------------- sinks
+
+
+def _new_recording(meta: RunMeta) -> Any:
+    rr = _rr()
+    return rr.RecordingStream(meta.application_id, recording_id=uuid.uuid4(), send_properties=True)
+
+
+# --------------------------------------------------------------------------- live logger
+
+
+class RunLogger:
+    """Live Rerun logging of one run, fed one tick at a time from the world loop.
+
+    Parameters
+    ----------
+    meta:
+        The run's :class:`RunMeta`.
+    rrd_path:
+        Where to save the recording (``DIR/recording.rrd``), or None for no file.
+    spawn_viewer:
+        Start a native viewer and stream to it.  Without a display this logs a
+        warning and carries on (the .rrd is still written).
+    web:
+        Serve the web viewer on 127.0.0.1 (a ``rerun --serve-web`` child
+        process) and stream to it; its page is :attr:`web_url` (also logged).
+    web_port:
+        HTTP port of the web viewer (0: a free one).
+    realtime:
+        Also index by the ``wall_time`` timeline (``wall_time`` argument of
+        :meth:`log_tick`, default ``time.time()``).
+    batch_ticks:
+        Flush after this many buffered ticks (1: every tick).
+    flush_interval:
+        …or once this many seconds have passed since the last flush.  The
+        cost of logging is mostly per flush and per entity (≈ 40 chunks a
+        flush for N = 6), not per tick: see ``bench/rerun_overhead.py``; the
+        defaults (64 ticks / 0.1 s) kept a real Zenoh fan-out loop at N = 6
+        within ≈ 10 % of its speed, 32 ticks / 0.05 s within ≈ 16–24 %.
+    send:
+        ``"chunks"`` (default): each flush builds one chunk per entity with
+        ``rr.chunk.Chunk.from_columns`` (the columnar twin of
+        ``send_columns``) and sends them in one ``rr.send_chunks`` call, ≈ 30 %
+        cheaper; ``"columns"``: one ``rr.send_columns`` per entity.  The
+        recordings are the same.
+    keep_viewer:
+        Leave the spawned native viewer window open at :meth:`close`
+        (default); False kills it by PID.
+    edge_error_scale:
+        Relative edge error |D_ij| / δ̃_ij² drawn fully red.
+    target_reflection:
+        Allow reflections when aligning the target formation (distance
+        constraints cannot tell a formation from its mirror image).
+    trail_ticks, event_ticks:
+        Trail length and event-marker persistence in the default blueprint [ticks].
+    strict:
+        Raise logging errors instead of warning once and dropping the batch.
+
+    Attributes
+    ----------
+    web_url:
+        URL of the web viewer page when ``web=True`` (else None).
+    viewer_pid, web_pid:
+        PIDs of the child processes started (or None).
+    """
+
+    def __init__(self, meta: RunMeta, *, rrd_path: Path | None, spawn_viewer: bool = False,
+                 web: bool = False, web_port: int = 0, realtime: bool = False, batch_ticks: int = 64,
+                 flush_interval: float = 0.1, keep_viewer: bool = True,
+                 edge_error_scale: float = 0.5, target_reflection: bool = True,
+                 trail_ticks: int = 150, event_ticks: int = 4, send: str = "chunks",
+                 strict: bool = False) -> None:
+        rr = _rr()
+        from viz import view
+        from viz.blueprint import default_blueprint
+
+        self.meta = meta
+        self.rrd_path = Path(rrd_path) if rrd_path is not None else None
+        self.realtime = bool(realtime)
+        self.batch_ticks = max(1, int(batch_ticks))
+        self.flush_interval = float(flush_interval)
+        self.keep_viewer = keep_viewer
+        self.strict = strict
+        self.web_url: str | None = None
+        self._web: view.WebViewerServer | None = None
+        self._viewer: view.NativeViewer | None = None
+        self._closed = False
+        self._errors = 0
+        self.rec = _new_recording(meta)
+        self.blueprint = default_blueprint(meta, trail_ticks=trail_ticks, event_ticks=event_ticks)
+
+        sinks: list[Any] = []
+        if self.rrd_path is not None:
+            self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.rrd_path)))
+        try:
+            if web:
+                self._web = view.WebViewerServer(web_port=web_port)
+                sinks.append(rr.GrpcSink(self._web.grpc_url))
+                self.web_url = self._web.url
+                log.warning("Rerun web viewer for run %s: %s", meta.run_id, self.web_url)
+            if spawn_viewer:
+                try:
+                    self._viewer = view.spawn_native_viewer()
+                    sinks.append(rr.GrpcSink(self._viewer.grpc_url))
+                except view.ViewerUnavailable as exc:
+                    log.warning("not streaming to a native Rerun viewer: %s", exc)
+            if sinks:
+                self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+            else:
+                # no sink at all: keep the data in memory only (tests, dry runs)
+                self.rec.memory_recording()
+            if send not in ("chunks", "columns"):
+                raise ValueError(f"send must be 'chunks' or 'columns', got {send!r}")
+            self._writer = _Writer(self.rec, meta, _Options(
+                edge_error_scale=edge_error_scale, target_reflection=target_reflection,
+                trail_ticks=trail_ticks, event_ticks=event_ticks), wall_clock=self.realtime)
+            self._writer.chunked = send == "chunks"
+            self._writer.write_static()
+        except BaseException:
+            self._stop_children(force_viewer=True)
+            raise
+        self._buf: list[tuple] = []
+        self._last_flush = time.perf_counter()
+
+    @property
+    def viewer_pid(self) -> int | None:
+        return self._viewer.pid if self._viewer is not None else None
+
+    @property
+    def web_pid(self) -> int | None:
+        return self._web.pid if self._web is not None else None
+
+    def log_tick(self, k: int, t: float, *, p: np.ndarray, pose: np.ndarray, triggered: np.ndarray,
+                 cbf_event: np.ndarray, qp_active: np.ndarray, u_bar: np.ndarray, e_norm: np.ndarray,
+                 threshold: np.ndarray, F: float, wall_time: float | None = None,
+                 faults: list[Mapping[str, Any]] | None = None,
+                 states: list[Mapping[str, Any]] | None = None,
+                 trigger_lhs: np.ndarray | None = None, min_dist: float | None = None) -> None:
+        """Buffer tick ``k``; flush when the batch is full or ``flush_interval`` has passed.
+
+        Parameters
+        ----------
+        k, t:
+            Tick index and simulated time t_k [s].
+        p:
+            (N, D) controlled points [m].
+        pose:
+            (N, 3) unicycle poses (x, y, θ) [m, m, rad], or (N, D) for single integrators.
+        triggered, cbf_event:
+            (N,) bool: τ¹ and τ² events at this tick.
+        qp_active:
+            (N,) bool: the CBF-QP changed the applied input at this tick.
+        u_bar:
+            (N, D) nominal inputs ū_i [m/s] (their norms are logged).
+        e_norm, threshold:
+            (N,) ‖e_i‖ and the trigger threshold [m].
+        F:
+            Formation error F(t_k) [m²].
+        wall_time:
+            Wall clock [s since the epoch] (realtime mode; default now).
+        faults, states:
+            Fault events and agent state changes of this tick (see module doc).
+        trigger_lhs:
+            (N,) max_j ‖e_j − e_i‖ [m], optional.
+        min_dist:
+            Min pairwise distance [m], optional (computed from p otherwise).
+        """
+        if self._closed:
+            raise RuntimeError("RunLogger is closed")
+        if self.realtime and wall_time is None:
+            wall_time = time.time()
+        self._buf.append((int(k), float(t), np.array(p, dtype=float), np.array(pose, dtype=float),
+                          np.array(triggered, dtype=bool), np.array(cbf_event, dtype=bool),
+                          np.array(qp_active, dtype=bool), np.array(u_bar, dtype=float),
+                          np.array(e_norm, dtype=float), np.array(threshold, dtype=float), float(F),
+                          wall_time, faults, states,
+                          None if trigger_lhs is None else np.array(trigger_lhs, dtype=float),
+                          None if min_dist is None else float(min_dist)))
+        if len(self._buf) >= self.batch_ticks or (time.perf_counter() - self._last_flush) >= self.flush_interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the buffered ticks now."""
+        self._last_flush = time.perf_counter()
+        if not self._buf:
+            return
+        buf, self._buf = self._buf, []
+        cols = list(zip(*buf))
+        have_lhs = all(x is not None for x in cols[14])
+        have_md = all(x is not None for x in cols[15])
+        have_wall = all(x is not None for x in cols[11])
+        batch = _Batch(
+            k=np.array(cols[0], np.int64), t=np.array(cols[1], float), p=np.stack(cols[2]),
+            pose=np.stack(cols[3]), triggered=np.stack(cols[4]), cbf_event=np.stack(cols[5]),
+            qp_active=np.stack(cols[6]), u_bar_norm=np.linalg.norm(np.stack(cols[7]), axis=-1),
+            e_norm=np.stack(cols[8]), threshold=np.stack(cols[9]), F=np.array(cols[10], float),
+            wall=np.array(cols[11], float) if have_wall else None,
+            faults=list(cols[12]) if any(x is not None for x in cols[12]) else None,
+            states=list(cols[13]) if any(x is not None for x in cols[13]) else None,
+            trigger_lhs=np.stack(cols[14]) if have_lhs else None,
+            min_dist=np.array(cols[15], float) if have_md else None,
+        )
+        try:
+            self._writer.write(batch)
+        except Exception:
+            if self.strict:
+                raise
+            self._errors += 1
+            if self._errors == 1:
+                log.exception("Rerun logging failed; dropping this batch (further failures are counted)")
+
+    def close(self) -> None:
+        """Flush, finalise the .rrd, stop the web server (and the viewer unless kept). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.flush()
+            self.rec.flush()
+        finally:
+            try:
+                self.rec.disconnect()
+            finally:
+                self._stop_children(force_viewer=not self.keep_viewer)
+        if self._errors:
+            log.warning("Rerun logging dropped %d batches", self._errors)
+
+    def _stop_children(self, *, force_viewer: bool) -> None:
+        if self._web is not None:
+            self._web.stop()
+        if self._viewer is not None and force_viewer:
+            self._viewer.stop()
+
+    def __enter__(self) -> "RunLogger":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # last resort: never leave a server behind
+        try:
+            if not getattr(self, "_closed", True):
+                self._stop_children(force_viewer=not getattr(self, "keep_viewer", True))
+        except Exception:
+            pass
+
+
+# --------------------------------------------------------------------------- offline
+
+
+def _per_tick_lists(src: Any, ticks: np.ndarray) -> list | None:
+    """Normalise fault/state information to one list (or None) per tick."""
+    if src is None:
+        return None
+    by_k: dict[int, list] = {}
+    if isinstance(src, Mapping):
+        for k, lst in src.items():
+            by_k.setdefault(int(k), []).extend(lst or [])
+    else:
+        for ev in src:
+            k = _get(ev, "k", "tick")
+            if k is not None:
+                by_k.setdefault(int(k), []).append(ev)
+    if not by_k:
+        return None
+    return [by_k.get(int(k)) for k in ticks]
+
+
+def _states_from_alive(alive: np.ndarray, ticks: np.ndarray) -> dict[int, list] | None:
+    alive = np.asarray(alive, bool)
+    if alive.size == 0 or alive.all():
+        return None
+    out: dict[int, list] = {}
+    prev = np.ones(alive.shape[1], bool)
+    for j in range(alive.shape[0]):
+        for i in np.flatnonzero(alive[j] != prev):
+            out.setdefault(int(ticks[j]), []).append(
+                {"agent": int(i), "state": "alive" if alive[j, i] else "absent",
+                 "reason": "reported" if alive[j, i] else "no report for this tick"})
+        prev = alive[j]
+    return out
+
+
+def log_run(run_dir: str | Path, meta: RunMeta | None = None, *, rrd_path: Path | None = None,
+            faults: Any = None, states: Any = None, chunk_ticks: int = 2000,
+            **options: Any) -> Path:
+    """Write ``run_dir/recording.rrd`` from ``trajectory.npz`` and ``summary.json``.
+
+    Parameters
+    ----------
+    run_dir:
+        A run directory in the :mod:`swarm.results` schema.
+    meta:
+        Run metadata; default :meth:`RunMeta.from_run` (summary + trajectory).
+    rrd_path:
+        Output path (default ``run_dir/recording.rrd``).
+    faults, states:
+        Optional fault events / agent state changes: a mapping tick → list of
+        dicts, or a list of dicts with a ``k`` or ``tick`` key (see the module
+        doc).  Without ``states``, the summary's ``agents.state_changes`` (the
+        emulator's world writes them) are used, else agents missing from the
+        ``alive`` array are shown as ``absent``.
+    chunk_ticks:
+        Ticks sent per ``send_columns`` batch (bounds memory for long runs).
+    options:
+        ``edge_error_scale``, ``target_reflection``, ``trail_ticks``,
+        ``event_ticks`` as for :class:`RunLogger`.
+
+    Returns
+    -------
+    Path of the written recording.
+    """
+    from swarm import results
+    from viz.blueprint import default_blueprint
+
+    rr = _rr()
+    run_dir = Path(run_dir)
+    summary = results.read_summary(run_dir)
+    traj = results.read_trajectory(run_dir)
+    meta = meta if meta is not None else RunMeta.from_run(run_dir, summary, traj)
+    out = Path(rrd_path) if rrd_path is not None else run_dir / RECORDING_NAME
+    opts = _Options(**options)
+
+    p = np.asarray(traj["p"], float)
+    kk = p.shape[0]
+    ticks = np.arange(kk, dtype=np.int64)
+    t = np.asarray(traj["t"], float) if "t" in traj else ticks * meta.dt
+    u = np.asarray(traj["u"], float)
+    u_bar = np.asarray(traj["u_bar"], float)
+    if "qp_active" in traj:      # written by swarm.recorder; else: the QP changed ū_i
+        qp_active = np.asarray(traj["qp_active"], bool)
+    else:
+        qp_active = np.linalg.norm(u - u_bar, axis=-1) > 1e-9
+    fault_lists = _per_tick_lists(faults, ticks)
+    recorded = summary.get("agents", {}).get("state_changes") if isinstance(summary.get("agents"), Mapping) else None
+    state_src = states if states is not None else recorded if recorded else (
+        _states_from_alive(traj["alive"], ticks) if "alive" in traj else None)
+    state_lists = _per_tick_lists(state_src, ticks)
+
+    rec = _new_recording(meta)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    bp = default_blueprint(meta, trail_ticks=opts.trail_ticks, event_ticks=opts.event_ticks)
+    rec.set_sinks(rr.FileSink(str(tmp)), default_blueprint=bp)
+    try:
+        writer = _Writer(rec, meta, opts, wall_clock=False)
+        if writer.target is None and len(meta.edges) and kk:
+            from swarm.alignment import formation_from_distances
+
+            # a finished run is usually close to its formation: start from the end
+            writer.target = formation_from_distances(meta.N, meta.D, meta.edges, meta.desired,
+                                                     init=p[-1])
+        writer.write_static()
+        for s in range(0, kk, max(1, int(chunk_ticks))):
+            sl = slice(s, min(kk, s + chunk_ticks))
+            writer.write(_Batch(
+                k=ticks[sl], t=t[sl], p=p[sl], pose=np.asarray(traj["pose"][sl], float),
+                triggered=np.asarray(traj["triggered"][sl], bool),
+                cbf_event=np.asarray(traj["cbf_event"][sl], bool), qp_active=qp_active[sl],
+                u_bar_norm=np.linalg.norm(u_bar[sl], axis=-1),
+                e_norm=np.asarray(traj["e_norm"][sl], float),
+                threshold=np.asarray(traj["threshold"][sl], float),
+                F=np.asarray(traj["F"][sl], float),
+                trigger_lhs=np.asarray(traj["trigger_lhs"][sl], float) if "trigger_lhs" in traj else None,
+                min_dist=np.asarray(traj["min_dist"][sl], float) if "min_dist" in traj else None,
+                faults=fault_lists[sl] if fault_lists is not None else None,
+                states=state_lists[sl] if state_lists is not None else None,
+            ))
+        rec.flush()
+    finally:
+        rec.disconnect()
+    tmp.replace(out)
+    return out
+
+
+__all__ = ["RunMeta", "RunLogger", "log_run", "agent_colors", "edge_error_colors", "RECORDING_NAME"]
+

@@ -1,0 +1,335 @@
+"""Open saved runs in a Rerun viewer; host the web viewer on the loopback interface.
+
+Everything here drives the ``rerun`` executable that ships inside the
+``rerun-sdk`` wheel (package ``rerun_cli``), as a child process owned by PID:
+
+* :func:`open_run` – open one or more runs (``DIR/recording.rrd``) in the
+  native viewer, or serve them to the web viewer, and block until Ctrl-C.
+* :class:`WebViewerServer` – ``rerun --serve-web --bind 127.0.0.1``: an HTTP
+  server with the web viewer plus a gRPC server, both bound to 127.0.0.1
+  (the in-process ``rr.serve_web_viewer`` of rerun-sdk 0.41 binds 0.0.0.0
+  and cannot be stopped, so it is not used).  Given .rrd files it serves
+  them; given none it is a proxy that SDKs log to (used by
+  :class:`viz.rerun_log.RunLogger` with ``web=True``).
+* :func:`spawn_native_viewer` – the native viewer, listening for the SDK on
+  127.0.0.1.  Without a display (no ``DISPLAY``/``WAYLAND_DISPLAY``) the
+  viewer would exit at once ("neither WAYLAND_DISPLAY nor WAYLAND_SOCKET nor
+  DISPLAY is set"), so it is not started and :class:`ViewerUnavailable` is
+  raised.
+
+No ``rerun`` Python import happens in this module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import quote
+
+log = logging.getLogger(__name__)
+
+LOOPBACK = "127.0.0.1"
+RECORDING_NAME = "recording.rrd"
+
+
+class ViewerUnavailable(RuntimeError):
+    """The viewer cannot run here (no executable, no display, or it exited)."""
+
+
+def rerun_executable() -> str:
+    """Path of the ``rerun`` binary shipped with rerun-sdk (else the one on PATH)."""
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.submodule_search_locations:
+        for loc in spec.submodule_search_locations:
+            exe = Path(loc) / "rerun"
+            if exe.is_file() and os.access(exe, os.X_OK):
+                return str(exe)
+    found = shutil.which("rerun")
+    if found:
+        return found
+    raise ViewerUnavailable("the rerun executable was not found (install rerun-sdk)")
+
+
+def has_display() -> bool:
+    """True when a native window can be opened (X11 or Wayland)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+                or os.environ.get("WAYLAND_SOCKET"))
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    """A TCP port that is free on ``host`` right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def _port_open(port: int, host: str = LOOPBACK) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, port)) == 0
+
+
+def grpc_url(port: int, host: str = LOOPBACK) -> str:
+    """The SDK/viewer URL of a Rerun gRPC server (``rerun+http://host:port/proxy``)."""
+    return f"rerun+http://{host}:{port}/proxy"
+
+
+def _tail(path: Path, n: int = 2000) -> str:
+    try:
+        return path.read_text(errors="replace")[-n:]
+    except OSError:
+        return ""
+
+
+@dataclass
+class _Child:
+    """A child process we own by PID, with its output in a temporary log file."""
+
+    proc: subprocess.Popen
+    log_path: Path
+    _closed: bool = field(default=False, repr=False)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """SIGTERM, then SIGKILL after ``timeout`` seconds; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    self.proc.kill()
+                self.proc.wait(timeout)
+        with contextlib.suppress(OSError):
+            self.log_path.unlink()
+
+
+def _start(args: list[str], *, new_session: bool) -> _Child:
+    fd, name = tempfile.mkstemp(prefix="swarm-rerun-", suffix=".log")
+    with os.fdopen(fd, "wb") as out:
+        proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=new_session)
+    return _Child(proc, Path(name))
+
+
+def _wait_ports(child: _Child, ports: list[int], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        if not child.alive():
+            msg = _tail(child.log_path)
+            child.stop()
+            raise ViewerUnavailable(f"{what} exited with code {child.proc.returncode}:\n{msg}")
+        if all(_port_open(p) for p in ports):
+            return
+        if time.monotonic() > deadline:
+            msg = _tail(child.log_path)
+            child.stop()
+            raise ViewerUnavailable(f"{what} did not listen on {ports} within {timeout:.0f} s:\n{msg}")
+        time.sleep(0.05)
+
+
+class WebViewerServer:
+    """The Rerun web viewer and a gRPC server, bound to 127.0.0.1, in a child process.
+
+    Parameters
+    ----------
+    rrd_paths:
+        Recordings to serve.  Empty: run as a proxy that SDKs can log to at
+        :attr:`grpc_url` (late viewers get the buffered data).
+    web_port, grpc_port:
+        TCP ports on 127.0.0.1; 0 picks free ones.
+    server_memory_limit:
+        How much log data the gRPC server buffers for late viewers.
+    startup_timeout:
+        Seconds to wait until both ports accept connections.
+
+    The server is running once the constructor returns; :meth:`stop` (or
+    leaving a ``with`` block) ends it.  :attr:`url` is the page to open.
+    """
+
+    def __init__(self, rrd_paths: list[Path] | tuple[Path, ...] = (), *, web_port: int = 0,
+                 grpc_port: int = 0, server_memory_limit: str = "1GiB",
+                 startup_timeout: float = 20.0) -> None:
+        self.web_port = int(web_port) or free_port()
+        self.grpc_port = int(grpc_port) or free_port()
+        if self.web_port == self.grpc_port:
+            self.grpc_port = free_port()
+        args = [rerun_executable(), *[str(p) for p in rrd_paths], "--serve-web",
+                "--bind", LOOPBACK, "--web-viewer-port", str(self.web_port),
+                "--port", str(self.grpc_port), "--server-memory-limit", server_memory_limit]
+        self._child = _start(args, new_session=True)
+        _wait_ports(self._child, [self.web_port, self.grpc_port], startup_timeout, "rerun web viewer")
+        log.info("Rerun web viewer at %s (pid %d)", self.url, self.pid)
+
+    @property
+    def pid(self) -> int:
+        """PID of the ``rerun`` process."""
+        return self._child.pid
+
+    @property
+    def grpc_url(self) -> str:
+        """gRPC URL (``rerun+http://127.0.0.1:PORT/proxy``) to log to or connect a viewer to."""
+        return grpc_url(self.grpc_port)
+
+    def page_url(self, **query: str) -> str:
+        """The viewer page, connected to the gRPC server; ``query`` adds URL parameters
+        (e.g. ``renderer="webgl"`` for a software-rendered headless browser)."""
+        q = "".join(f"&{k}={quote(str(v), safe='')}" for k, v in query.items())
+        return f"http://{LOOPBACK}:{self.web_port}/?url={quote(self.grpc_url, safe='')}{q}"
+
+    @property
+    def url(self) -> str:
+        """The page to open in a browser."""
+        return self.page_url()
+
+    def alive(self) -> bool:
+        return self._child.alive()
+
+    def stop(self) -> None:
+        """Stop the server process (idempotent)."""
+        self._child.stop()
+
+    def __enter__(self) -> "WebViewerServer":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class NativeViewer:
+    """A native Rerun viewer window in a child process, listening on 127.0.0.1.
+
+    Raises :class:`ViewerUnavailable` when there is no display or the viewer
+    exits during start-up.  ``new_session=True`` keeps it alive when the
+    parent is interrupted with Ctrl-C.
+    """
+
+    def __init__(self, rrd_paths: list[Path] | tuple[Path, ...] = (), *, port: int = 0,
+                 new_session: bool = True, startup_timeout: float = 15.0) -> None:
+        if not has_display():
+            raise ViewerUnavailable(
+                "no display (DISPLAY / WAYLAND_DISPLAY are unset): the native Rerun viewer "
+                "cannot open a window here; use the web viewer (web=True / --web) instead")
+        self.port = int(port) or free_port()
+        args = [rerun_executable(), *[str(p) for p in rrd_paths], "--bind", LOOPBACK,
+                "--port", str(self.port)]
+        if not rrd_paths:
+            args.append("--expect-data-soon")
+        self._child = _start(args, new_session=new_session)
+        _wait_ports(self._child, [self.port], startup_timeout, "rerun native viewer")
+
+    @property
+    def pid(self) -> int:
+        return self._child.pid
+
+    @property
+    def grpc_url(self) -> str:
+        return grpc_url(self.port)
+
+    def alive(self) -> bool:
+        return self._child.alive()
+
+    def wait(self) -> int:
+        """Block until the viewer window is closed; return its exit code."""
+        return self._child.proc.wait()
+
+    def stop(self) -> None:
+        self._child.stop()
+
+
+def spawn_native_viewer(*, port: int = 0) -> NativeViewer:
+    """Start a native viewer that SDKs can stream to at ``viewer.grpc_url``."""
+    return NativeViewer(port=port)
+
+
+def recording_path(run: str | os.PathLike) -> Path:
+    """``run`` itself if it is an .rrd file, else ``run/recording.rrd`` (which must exist)."""
+    p = Path(run)
+    if p.is_dir():
+        p = p / RECORDING_NAME
+    if not p.is_file():
+        raise FileNotFoundError(f"no recording at {p} (run `swarm simulate`/`swarm run` first, "
+                                f"or viz.rerun_log.log_run(DIR) to make one)")
+    return p
+
+
+def open_run(run_dir: str | os.PathLike | list[str | os.PathLike], web: bool = False, *,
+             port: int = 0, grpc_port: int = 0, block: bool = True,
+             announce=None) -> WebViewerServer | NativeViewer:
+    """Open saved run(s) in a Rerun viewer.
+
+    Parameters
+    ----------
+    run_dir:
+        A run directory (holding ``recording.rrd``), an .rrd path, or a list
+        of them (e.g. a simulated and an emulated run, to compare side by side).
+    web:
+        False: the native viewer (needs a display).  True: serve the web
+        viewer on 127.0.0.1 and announce its URL.
+    port, grpc_port:
+        Web-viewer HTTP port and gRPC port for ``web=True`` (0: free ports);
+        for the native viewer ``port`` is its gRPC port.
+    block:
+        Wait until Ctrl-C (web) or until the window is closed (native), then
+        stop the child process.  With ``block=False`` the caller owns the
+        returned server/viewer and must ``stop()`` it.
+    announce:
+        Called with a one-line message giving the URL (the CLI passes ``print``);
+        the message is also logged at INFO.
+
+    Returns
+    -------
+    The :class:`WebViewerServer` or :class:`NativeViewer` (already stopped if ``block``).
+
+    Raises
+    ------
+    FileNotFoundError
+        A run has no recording.
+    ViewerUnavailable
+        The native viewer cannot run (no display), or the viewer failed to start.
+    """
+    runs = run_dir if isinstance(run_dir, (list, tuple)) else [run_dir]
+    paths = [recording_path(r) for r in runs]
+    viewer: WebViewerServer | NativeViewer
+    if web:
+        viewer = WebViewerServer(paths, web_port=port, grpc_port=grpc_port)
+        msg = f"Rerun web viewer: {viewer.url}   (Ctrl-C to stop)"
+    else:
+        viewer = NativeViewer(paths, port=port, new_session=False)
+        msg = f"Rerun viewer opened (pid {viewer.pid}); close the window or Ctrl-C to stop"
+    log.info("%s", msg)
+    if announce is not None:
+        announce(msg)
+    if not block:
+        return viewer
+    try:
+        if web:
+            while viewer.alive():
+                time.sleep(0.5)
+        else:
+            viewer.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+    return viewer
