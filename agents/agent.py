@@ -242,7 +242,8 @@ class Agent:
             "cmd", i=self.i, k=k, u=u.tolist(), cmd=cmd.tolist(), tau1=bool(out.tau1[0]), tau2=bool(out.tau2[0]),
             qp=bool(out.qp_active[0]), u_bar=self.ctl.u_bar[0].tolist(), e=float(test.e_norm[0]),
             thr=float(test.threshold[0]) if np.isfinite(test.threshold[0]) else -1.0, lhs=float(test.lhs[0]),
-            period_s=self._period, qps=self.ctl.qp_stats.solves, qpf=self.ctl.qp_stats.fallbacks))
+            period_s=self._period, qps=self.ctl.qp_stats.solves, qpf=self.ctl.qp_stats.fallbacks,
+            qpi=self.ctl.qp_stats.infeasible))
         self.stats.ticks += 1
 
     # -- loops --------------------------------------------------------------------

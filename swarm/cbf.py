@@ -6,8 +6,10 @@ For agent i, with h_ij = δ_ij² − δ_min² and r_ij = x_j − x_i:
 
 (−(x_i − x_j)ᵀu = r_ijᵀu.)  The QP is solved with OSQP, one warm-started
 workspace per agent, and skipped when ū_i is already feasible.  When OSQP
-does not report *solved*, the **fallback** is to stop (u = 0): the held
-safe action of a robot that cannot certify a motion; it is counted.
+does not report *solved* (warm, then once more cold), the **fallback** is an
+exact solver that enumerates active sets of at most D constraints (counted);
+if no input satisfies the constraints at all, the robot stops (u = 0; counted
+as ``infeasible``).
 
 OSQP is reached through its compiled extension directly: the ``osqp``
 package's Python layer imports SciPy (≈160 ms and ≈20 MB per process), and
@@ -73,18 +75,34 @@ class _CscArrays:
 
 
 def _make_csc(ext, shape, data, indices, indptr):
+    """OSQP ``CSC`` from arrays, without loading SciPy (see the module docstring).
+
+    While the constructor runs, ``scipy`` and ``scipy.sparse`` are stand-ins
+    (unless the real ones are loaded already); the lock keeps threads that set
+    up solvers at the same time from seeing each other's stand-ins.
+    """
     mat = _CscArrays(shape, data, indices, indptr)
-    if "scipy.sparse" in sys.modules:
-        return ext.CSC(mat)
-    stub = types.ModuleType("scipy.sparse")
-    stub.isspmatrix_csc = lambda a: isinstance(a, _CscArrays)
     with _EXT_LOCK:
-        sys.modules["scipy.sparse"] = stub
+        real = sys.modules.get("scipy.sparse")
+        if real is not None and not getattr(real, "_swarm_stub", False):
+            return ext.CSC(mat)
+        installed = {}
+        for name in ("scipy", "scipy.sparse"):
+            if name not in sys.modules:
+                mod = types.ModuleType(name)
+                mod._swarm_stub = True
+                sys.modules[name] = mod
+                installed[name] = mod
+        sparse = sys.modules["scipy.sparse"]
+        sparse.isspmatrix_csc = lambda a: isinstance(a, _CscArrays)
+        if "scipy" in installed:
+            installed["scipy"].sparse = sparse
         try:
             return ext.CSC(mat)
         finally:
-            if sys.modules.get("scipy.sparse") is stub:
-                del sys.modules["scipy.sparse"]
+            for name, mod in installed.items():
+                if sys.modules.get(name) is mod:
+                    del sys.modules[name]
 
 
 def constraint_rows(r: np.ndarray, mask: np.ndarray, delta_min: float, gamma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -108,8 +126,9 @@ def feasible(u: np.ndarray, r: np.ndarray, mask: np.ndarray, delta_min: float, g
 
 @dataclass
 class QpStats:
-    solves: int = 0
-    fallbacks: int = 0
+    solves: int = 0      #: QPs solved (ū was infeasible)
+    fallbacks: int = 0   #: OSQP failed twice (warm, then cold) or was inexact: solved by enumeration
+    infeasible: int = 0  #: no input satisfies the constraints: the robot stops (u = 0)
 
 
 class CbfQp:
@@ -122,8 +141,8 @@ class CbfQp:
 
     SETTINGS = dict(
         verbose=False, polishing=False, warm_starting=True,
-        eps_abs=1e-8, eps_rel=1e-8, max_iter=20000,
-        adaptive_rho=True, adaptive_rho_interval=25,  # fixed interval: deterministic
+        eps_abs=1e-6, eps_rel=1e-6, max_iter=20000,
+        adaptive_rho=True, adaptive_rho_interval=50,  # fixed interval: deterministic
     )
 
     def __init__(self, dim: int, deg: int, u_max: float):
@@ -169,44 +188,105 @@ class CbfQp:
             self._solver.update_data_mat(P_x=None, P_i=None, A_x=a_x, A_i=None)
         self._solver.solve()
         info = self._solver.info
+        if info.status_val != ext.OSQP_SOLVED:
+            # A warm start can stall ADMM on a problem a cold start solves: retry once cold.
+            self._setup(q, a_x, lo, hi)
+            self._solver.solve()
+            info = self._solver.info
         self.last_status = str(info.status)
         x = np.array(self._solver.solution.x, dtype=np.float64)
-        if info.status_val != ext.OSQP_SOLVED or not np.all(np.isfinite(x)):
-            self.stats.fallbacks += 1
+        if info.status_val == ext.OSQP_SOLVED and np.all(np.isfinite(x)):
+            y = np.array(self._solver.solution.y, dtype=np.float64)
+            u = refine_active_set(u_bar, rows, bounds, self.u_max, x, y)
+            if u is not None:
+                return u
+        # OSQP failed, or its answer is not feasible to FEAS_TOL: the exact solver.
+        self.stats.fallbacks += 1
+        u = exact_projection(u_bar, rows, bounds, self.u_max)
+        if u is None:
+            self.stats.infeasible += 1
             return np.zeros(n)
-        y = np.array(self._solver.solution.y, dtype=np.float64)
-        return refine_active_set(u_bar, rows, bounds, self.u_max, x, y)
+        return u
+
+
+def _stack(rows: np.ndarray, bounds: np.ndarray, u_max: float) -> tuple[np.ndarray, np.ndarray]:
+    n = rows.shape[1]
+    a = np.vstack([rows, np.eye(n), -np.eye(n)])
+    b = np.concatenate([bounds, np.full(n, u_max), np.full(n, u_max)])
+    return a, b
+
+
+def _is_feasible(u: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.all(a @ u - b <= FEAS_TOL * np.maximum(1.0, np.abs(b))))
+
+
+def _project_on(u_bar: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """u = ū − Aᵀλ with A u = b (rows of A independent); None if singular."""
+    if len(a) == 0:
+        return u_bar.copy(), np.zeros(0)
+    g = a @ a.T
+    if np.linalg.matrix_rank(g) < len(a):
+        return None
+    lam = np.linalg.solve(g, a @ u_bar - b)
+    return u_bar - a.T @ lam, lam
+
+
+def exact_projection(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u_max: float) -> np.ndarray | None:
+    """The QP's solution by enumerating active sets of at most D constraints.
+
+    A strictly convex QP in D variables has an optimum with at most D linearly
+    independent active constraints; the first candidate that is feasible with
+    non-negative multipliers satisfies the KKT conditions and is the optimum.
+    Used only when OSQP fails (counted as a fallback): at most a few thousand
+    D×D solves.  Returns None when the constraints admit no input.
+    """
+    from itertools import combinations
+    a, b = _stack(rows, bounds, u_max)
+    n = len(u_bar)
+    for size in range(0, n + 1):
+        for idx in combinations(range(len(a)), size):
+            sel = list(idx)
+            res = _project_on(u_bar, a[sel], b[sel])
+            if res is None:
+                continue
+            u, lam = res
+            if np.all(lam >= -1e-12) and _is_feasible(u, a, b):
+                return u
+    return None
 
 
 def refine_active_set(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u_max: float,
-                      x: np.ndarray, y: np.ndarray) -> np.ndarray:
+                      x: np.ndarray, y: np.ndarray) -> np.ndarray | None:
     """Polish OSQP's answer: solve the KKT system on its active set exactly.
 
     OSQP's own polishing prints to stdout from C when it finds no active set,
-    so we do the equivalent here: with the constraints that OSQP's duals ``y``
-    mark active held as equalities, u = ū − Aᵀ(AAᵀ)⁻¹(Aū − b).  The result
-    is kept only if it is feasible and its multipliers are non-negative;
-    otherwise OSQP's ``x`` stands.
+    so we do the equivalent here: the constraints that OSQP's duals ``y`` mark
+    active (largest multiplier first, keeping only linearly independent ones,
+    so a degenerate vertex still works) are held as equalities,
+    u = ū − Aᵀ(AAᵀ)⁻¹(Aū − b).  The result is kept if it is feasible with
+    non-negative multipliers; else OSQP's ``x`` if *it* is feasible to
+    :data:`FEAS_TOL`; else ``None`` (the caller solves exactly).
     """
+    a_full, b_full = _stack(rows, bounds, u_max)
     n = len(u_bar)
-    a_full = np.vstack([rows, np.eye(n), -np.eye(n)])
-    b_full = np.concatenate([bounds, np.full(n, u_max), np.full(n, u_max)])
     deg = len(rows)
     dual = np.concatenate([y[:deg], np.maximum(y[deg:], 0.0), np.maximum(-y[deg:], 0.0)])
     scale = max(1.0, float(np.abs(dual).max()))
-    act = np.flatnonzero(dual > 1e-7 * scale)
-    if len(act) == 0:
-        cand = u_bar.copy()
-        lam = np.zeros(0)
-    else:
-        a = a_full[act]
-        b = b_full[act]
-        try:
-            lam = np.linalg.solve(a @ a.T, a @ u_bar - b)
-        except np.linalg.LinAlgError:
-            return x
-        cand = u_bar - a.T @ lam
-    slack = a_full @ cand - b_full
-    if np.all(lam >= -1e-12) and np.all(slack <= FEAS_TOL * np.maximum(1.0, np.abs(b_full))):
-        return cand
-    return x
+    slack = a_full @ x - b_full
+    near = slack >= -1e-7 * np.maximum(1.0, np.abs(b_full))
+    order = [int(i) for i in np.argsort(-dual, kind="stable") if dual[i] > 1e-9 * scale or near[i]]
+    chosen: list[int] = []
+    for i in order:
+        if len(chosen) == n:
+            break
+        if np.linalg.matrix_rank(a_full[chosen + [i]]) == len(chosen) + 1:
+            chosen.append(i)
+    res = _project_on(u_bar, a_full[chosen], b_full[chosen])
+    if res is not None:
+        cand, lam = res
+        if np.all(lam >= -1e-12) and _is_feasible(cand, a_full, b_full):
+            return cand
+    xc = np.clip(x, -u_max, u_max)
+    if _is_feasible(xc, a_full, b_full):
+        return xc
+    return None

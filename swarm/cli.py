@@ -117,7 +117,7 @@ def cmd_reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="swarm", description=__doc__.splitlines()[0] if __doc__ else None)
+    ap = argparse.ArgumentParser(prog="swarm", description="swarm: a multi-process swarm emulator for distributed event-triggered formation control")
     ap.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 

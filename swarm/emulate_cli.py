@@ -103,7 +103,7 @@ def register(sub) -> None:
     p.add_argument("--credentials", default=None, metavar="FILE")
     p.set_defaults(func=cmd_agent)
 
-    p = sub.add_parser("_agent-host", help=argparse.SUPPRESS)
+    p = sub.add_parser("_agent-host", help="(internal) fork agent processes; used by swarm run")
     _common(p)
     p.add_argument("--ids", required=True)
     p.add_argument("--run", required=True)

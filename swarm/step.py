@@ -188,4 +188,5 @@ class Controllers:
         for q in self.qps:
             s.solves += q.stats.solves
             s.fallbacks += q.stats.fallbacks
+            s.infeasible += q.stats.infeasible
         return s

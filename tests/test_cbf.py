@@ -150,12 +150,6 @@ def degenerate(u, rows, bounds, u_max, tol=1e-9):
     return bool(act.any()) and int(act.sum()) > np.linalg.matrix_rank(a[act])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "swarm/cbf.py refine_active_set: with linearly dependent active constraints, e.g. a degenerate vertex (3 constraints active in R²: "
-    "u_x + u_y ≤ 0 and the box corner (0.5, −0.5)) A·Aᵀ is singular, np.linalg.solve raises, and "
-    "OSQP's unpolished x = (0.5 + 2.2e-9, −0.5 − 2.2e-9) is returned: it breaks the box by 4.4e-9 "
-    "relative (> FEAS_TOL = 1e-9), so cbf.feasible rejects the filter's own output on the next "
-    "tick (a spurious τ² event and QP solve); a least-squares/pseudo-inverse solve would fix it"))
 def test_qp_degenerate_vertex_is_feasible():
     """ū = (2, 0.25), u_x + u_y ≤ 0, |u| ≤ 0.5: the projection is the corner (0.5, −0.5)."""
     u_bar, rows, bounds, u_max = np.array([2.0, 0.25]), np.array([[1.0, 1.0]]), np.array([0.0]), 0.5
@@ -203,11 +197,6 @@ def test_qp_three_d_output_is_feasible_and_optimal():
         assert np.all(np.linalg.norm(cloud[feas] - u_bar, axis=1) >= d_best - 1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "swarm/cbf.py CbfQp.solve: OSQP (fresh workspace, eps 1e-8, max_iter 20000) stops at 'maximum "
-    "iterations reached' on this small feasible 2-D QP with one negative bound (an agent inside "
-    "δ_min of a neighbour); the fallback u = 0 then violates that constraint (0 > −0.4996), so the "
-    "robot neither escapes nor follows the projection (−0.0169, 0.2592)"))
 def test_qp_feasible_with_a_negative_bound_is_solved():
     u_bar = np.array([-2.463858688909222, 1.0334679737889179])
     rows = np.array([[-0.47685022583130277, 1.450386404152399],
@@ -264,11 +253,6 @@ def test_qp_does_not_load_scipy_sparse():
     assert not any(m == "scipy.sparse" or m.startswith("scipy.sparse.") for m in mods), mods
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "swarm/cbf.py _make_csc (line ~84) puts a stub only under sys.modules['scipy.sparse']; the "
-    "extension's `import scipy.sparse` first imports the real parent package `scipy` "
-    "(scipy/__init__, scipy._lib…, ≈11 ms), contradicting the module docstring "
-    "'agent processes never load SciPy'; stubbing the parent too would fix it"))
 def test_qp_does_not_import_scipy_at_all():
     assert _modules_after_a_solve() == set()
 
@@ -405,11 +389,6 @@ points = [[0.1, 0.0], [0.0623, 0.0782], [-0.0223, 0.0975], [-0.0901, 0.0434],
 """
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "swarm/cbf.py CbfQp.solve: the warm-started OSQP workspace reaches 'maximum iterations "
-    "reached' (max_iter = 20000) on feasible QPs of this run (all bounds > 0, so u = 0 is "
-    "feasible; a fresh CbfQp solves the same data), and the fallback stops the robot (u = 0) "
-    "instead of returning the projection: 2 fallbacks in 2298 solves"))
 def test_no_fallback_on_feasible_qps_in_a_crowded_run(tmp_path, monkeypatch):
     import warnings
 

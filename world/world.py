@@ -73,7 +73,7 @@ class World:
         self._last_cmd_time = np.full(n, -np.inf)
         self._held = np.zeros((n, 2 if sc.unicycle else sc.dim))
         self._periods: list[float] = []
-        self.qp_counts: dict[int, tuple[int, int]] = {}   # agent -> (solves, fallbacks), cumulative
+        self.qp_counts: dict[int, tuple[int, int, int]] = {}   # agent -> (solves, fallbacks, infeasible)
 
     # -- callbacks ---------------------------------------------------------------
 
@@ -118,10 +118,10 @@ class World:
         if vec is None or msg.floats(m["u"], self.sc.dim) is None or msg.floats(m["u_bar"], self.sc.dim) is None:
             self.dec._reject(key, "shape")
             return
-        qps, qpf = m.get("qps"), m.get("qpf")
+        qps, qpf, qpi = m.get("qps"), m.get("qpf"), m.get("qpi", 0)
         with self._lock:
-            if isinstance(qps, int) and isinstance(qpf, int):
-                self.qp_counts[i] = (qps, qpf)
+            if isinstance(qps, int) and isinstance(qpf, int) and isinstance(qpi, int):
+                self.qp_counts[i] = (qps, qpf, qpi)
             if self.mode == "realtime":
                 self._held[i] = vec
                 self._last_cmd_time[i] = time.monotonic()
@@ -353,3 +353,4 @@ class _QpCounts:
     def __init__(self, counts: dict[int, tuple[int, int]]):
         self.solves = sum(c[0] for c in counts.values())
         self.fallbacks = sum(c[1] for c in counts.values())
+        self.infeasible = sum(c[2] for c in counts.values())
