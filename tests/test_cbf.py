@@ -131,9 +131,21 @@ def test_qp_matches_brute_force_with_box(case):
     assume(not degenerate(expected, rows, bounds, u_max))
     qp = cbf.CbfQp(2, len(rows), u_max)
     u = qp.solve(u_bar, rows, bounds)
-    assert qp.stats.fallbacks == 0, qp.last_status
+    # OSQP may stall on a cone vertex (e.g. ū = (1, 1), rows [[-2, 1/16], [1, 0]], b = 0,
+    # u_max = 1000); the exact fallback must then give the projection all the same.
+    assert qp.stats.infeasible == 0, qp.last_status
     np.testing.assert_allclose(u, expected, atol=1e-8)
     assert_feasible(u, rows, bounds, u_max)
+
+
+def test_exact_fallback_when_osqp_stalls():
+    """A case where OSQP reaches max_iter: counted as a fallback, answered exactly."""
+    u_bar, rows, bounds, u_max = np.array([1.0, 1.0]), np.array([[-2.0, 0.0625], [1.0, 0.0]]), np.zeros(2), 1000.0
+    qp = cbf.CbfQp(2, 2, u_max)
+    u = qp.solve(u_bar, rows, bounds)
+    np.testing.assert_allclose(u, brute_force_projection(u_bar, rows, bounds, u_max), atol=1e-12)
+    assert qp.stats.solves == 1 and qp.stats.infeasible == 0
+    np.testing.assert_allclose(cbf.exact_projection(u_bar, rows, bounds, u_max), u, atol=1e-15)
 
 
 def n_active(u, rows, bounds, u_max, tol=1e-9):
