@@ -166,14 +166,15 @@ class Agent:
         """Wait (bounded) for the announced events due by tick k."""
         d = self.sc.event_latency
         deadline = time.monotonic() + self.sc.emulator["phase_timeout_s"]
-        with self._cond:
-            while True:
+        while True:
+            self.on_tick(k)                    # the fault layer releases what is due by now
+            with self._cond:
                 due = []
                 for (j, s), sent in list(self._pending.items()):
                     arr = self.arrival(j, s, sent)
                     if arr is None:
                         del self._pending[(j, s)]      # the plan drops it: stale memory
-                    elif arr + d <= k:
+                    elif max(arr, sent + d) <= k:
                         due.append((j, s))
                 if not due or self._world_lost.is_set():
                     return
@@ -185,7 +186,7 @@ class Agent:
                     for key in due:
                         self._pending.pop(key, None)
                     return
-                self._cond.wait(left)
+                self._cond.wait(min(left, 0.05))
 
     def _apply_events(self, k: int) -> None:
         """Apply received events whose tick + latency ≤ k, oldest first."""

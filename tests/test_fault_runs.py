@@ -1,0 +1,137 @@
+"""Runs under fault plans: deterministic, replayable, predicted by the reference.
+
+The fault layer makes every decision a pure function of (seed, channel,
+sender, receiver, seq), and an agent knows from the plan which announced
+events will reach it and when; so a faulty lockstep emulator run equals the
+reference simulator run with the same plan, bit for bit.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import warnings
+
+import numpy as np
+import pytest
+
+from swarm import faults_runtime, reference, results, scenario
+from swarm.launcher import run as launch
+from swarm.transport.faulty import FaultCounters
+from swarm.transport.memory import MemoryBus
+
+
+def _load(name, sets=()):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return scenario.load(name, list(sets))
+
+
+def run_faulty_in_memory(sc, plan, out_dir):
+    from agents.agent import Agent
+    from world.world import World
+    bus = MemoryBus()
+    world = World(sc, bus.transport("f"), out_dir)
+    world.start()
+    threads, wrapped, agents = [], [], []
+    for i in range(sc.n):
+        t, arrival, on_tick = faults_runtime.agent_transport(sc, plan, i, bus.transport("f"))
+        a = Agent(sc, i, t, arrival=arrival, on_tick=on_tick)
+        a.start(5.0)
+        agents.append(a)
+        wrapped.append(t)
+        th = threading.Thread(target=a.run_lockstep, daemon=True)
+        th.start()
+        threads.append(th)
+    world.wait_for_agents(5.0)
+    world.run_lockstep()
+    s = world.finish(True)
+    for th in threads:
+        th.join(5.0)
+    counters = FaultCounters.merge(*[getattr(t, "fault_counters", FaultCounters()) for t in wrapped])
+    return s, world.rec.arrays(), counters, agents
+
+
+PLANS = [
+    ("paper-complete", [], "drop event 0.3"),
+    ("paper-complete", [], "delay event 3"),
+    ("paper-complete", [], "delay event 2-6"),
+    ("paper-complete", [], "duplicate event 0.5"),
+    ("paper-complete", [], "reorder event 0.5"),
+    ("paper-cycle", [], "partition 0,1,2|3,4,5 ticks 50-150"),
+    ("paper-cycle", ["event_latency=1"], "delay event 2"),
+    ("paper-cycle", [], "drop event 1.0 from 2"),
+]
+
+
+@pytest.mark.parametrize("name,sets,spec", PLANS, ids=[p[2] + (" lat1" if p[1] else "") for p in PLANS])
+def test_faulty_emulator_equals_faulty_reference(tmp_path, name, sets, spec):
+    sc = _load(name, list(sets) + ["ticks=250"])
+    plan = faults_runtime.load_plan(sc, None, [spec])
+    s, arr, counters, agents = run_faulty_in_memory(sc, plan, tmp_path)
+    ref = reference.simulate(sc, plan=plan)
+    ref_arr = ref.pop("_arrays")
+    assert np.array_equal(arr["p"], ref_arr["p"])
+    assert np.array_equal(arr["triggered"], ref_arr["triggered"])
+    assert s["tau1_per_agent"] == ref["tau1_per_agent"] and s["tau2_per_agent"] == ref["tau2_per_agent"]
+    assert sum(s["agents"]["timeouts"]) == 0                     # nobody waited for a lost event
+    assert sum(a.stats.event_wait_timeouts for a in agents) == 0
+    ev = counters.to_dict()["event"]
+    if spec.startswith("drop") or spec.startswith("partition"):
+        assert ev["dropped"] == ref["event_faults"]["dropped"] > 0
+    if spec.startswith("duplicate"):
+        assert ev["duplicated"] > 0
+    if spec.startswith("delay") or spec.startswith("reorder"):
+        assert ev["delayed"] > 0
+
+
+def test_drop_rate_matches_the_plan(tmp_path):
+    sc = _load("paper-complete", ["ticks=400"])
+    plan = faults_runtime.load_plan(sc, None, ["drop event 0.3"])
+    s, arr, counters, _ = run_faulty_in_memory(sc, plan, tmp_path)
+    ev = counters.to_dict()["event"]
+    n = ev["received"]
+    p_hat = ev["dropped"] / n
+    assert n > 500 and abs(p_hat - 0.3) < 4 * np.sqrt(0.3 * 0.7 / n)
+
+
+def test_same_seed_replays_different_seed_differs():
+    sc = _load("paper-complete", ["ticks=300"])
+    a = reference.simulate(sc, plan=faults_runtime.load_plan(sc, None, ["drop event 0.4"]))
+    b = reference.simulate(sc, plan=faults_runtime.load_plan(sc, None, ["drop event 0.4"]))
+    sc2 = _load("paper-complete", ["ticks=300", "seed=7"])
+    c = reference.simulate(sc2, plan=faults_runtime.load_plan(sc2, None, ["drop event 0.4"]))
+    assert np.array_equal(a["_arrays"]["p"], b["_arrays"]["p"])
+    assert not np.array_equal(a["_arrays"]["p"], c["_arrays"]["p"])
+
+
+def test_lost_events_leave_stale_memory_and_cost_triggers():
+    sc = _load("paper-complete", ["ticks=600"])
+    clean = reference.simulate(sc)
+    lossy = reference.simulate(sc, plan=faults_runtime.load_plan(sc, None, ["drop event 0.5"]))
+    assert lossy["tau1"] > clean["tau1"]          # stale memories make errors grow faster
+    assert lossy["complete"]
+
+
+def test_safety_under_event_faults_reference():
+    """The CBF uses fresh sensing: event faults cannot bring robots inside δ_min."""
+    sc = _load("paper-complete", [])
+    for spec in ("drop event 0.5", "delay event 5-20", "partition 0,1,2|3,4,5"):
+        s = reference.simulate(sc, plan=faults_runtime.load_plan(sc, None, [spec]))
+        assert s["min_distance"] >= sc.delta_min - 1e-3, spec
+
+
+@pytest.mark.multiprocess
+def test_drop_half_the_events_on_real_processes(tmp_path):
+    run_name = f"drop-{os.getpid()}"
+    code, out, s = launch("paper-complete", fault_specs=["drop event 0.5"], out=str(tmp_path / "run"),
+                          run_name=run_name, no_recording=True, quiet=True)
+    assert code == 0 and s["complete"]
+    sc = _load("paper-complete")
+    assert s["min_distance"] >= sc.delta_min - 1e-3
+    ref = reference.simulate(sc, plan=faults_runtime.load_plan(sc, None, ["drop event 0.5"]))
+    traj = results.read_trajectory(out)
+    assert np.array_equal(traj["p"], ref["_arrays"]["p"])
+    assert s["tau1_per_agent"] == ref["tau1_per_agent"]
+    ev = s["faults"]["event"]
+    assert ev["dropped"] > 0 and abs(ev["dropped"] / ev["received"] - 0.5) < 0.1
