@@ -16,13 +16,23 @@ import numpy as np
 def normalise_edges(pairs: Iterable[Iterable[int]], n: int) -> np.ndarray:
     """Validate ``pairs`` of agent ids and return them as sorted ``(M, 2)`` edges.
 
-    Raises ``ValueError`` for self-loops, ids outside ``0..n-1`` and duplicates.
+    Raises ``ValueError`` for an entry that is not a pair, an endpoint that is
+    not an integer (a bool, ``1.5`` or ``"1"`` is refused, never truncated or
+    parsed), self-loops, ids outside ``0..n-1`` and duplicates.
     """
     out = set()
-    for pair in pairs:
-        pair = tuple(int(v) for v in pair)
-        if len(pair) != 2:
-            raise ValueError(f"edge {pair!r} must have two endpoints")
+    for given in pairs:
+        try:
+            ends = () if isinstance(given, (str, bytes)) else tuple(given)
+        except TypeError:
+            ends = ()
+        if len(ends) != 2:
+            raise ValueError(f"edge {given!r} must be a pair of agent ids")
+        for v in ends:
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+                raise ValueError(f"edge {given!r}: endpoint {v!r} is not an integer agent id "
+                                 f"({type(v).__name__})")
+        pair = (int(ends[0]), int(ends[1]))
         i, j = pair
         if not (0 <= i < n and 0 <= j < n):
             raise ValueError(f"edge {pair!r} names an agent outside 0..{n - 1}")

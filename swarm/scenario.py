@@ -4,7 +4,10 @@ A scenario is selected by name (a file shipped in ``swarm/scenarios/``) or by
 path.  ``--set key=value`` overrides any key before validation; ``key`` is a
 dotted path (``graph.kind``) or a bare name that is unique in the schema
 (``alpha``, ``Ts``, ``sigma``…).  Unknown keys, wrong types and impossible
-values are :class:`ScenarioError` naming the key and the value.  A desired
+values are :class:`ScenarioError` naming the key and the value; an entry of a
+list is named by its index (``formation.distances[2] = [0, 1, True]: …``).
+Every number passes one gate (``_number``): never a bool, always finite, an
+``int`` where an integer is meant, and in range.  A desired
 distance at or below δ_min and a non-rigid graph are warnings: the paper's own
 V has a pair below δ_min and its cycle graph is not rigid, and both must run.
 
@@ -12,7 +15,7 @@ Schema (types; defaults in brackets)::
 
     name str            description str [""]       n int (agents)
     dim 2|3             plant "unicycle"|"single_integrator"
-    dt float>0 [s]      ticks int>0                 seed int [0]
+    dt float>0 [s]      ticks int>0                 seed int>=0 [0]
     alpha float>0       sigma float in (0,1)
     trigger "event"|"periodic" ["event"]            Ts float>0 [s] [dt]
     event_latency int>=0 [0]                        delta_min float>0 [m]
@@ -247,23 +250,81 @@ def _get(table: dict, name: str, key: str, default: Any = None, required: bool =
     return table[key]
 
 
-def _positive(key: str, value: float) -> float:
-    value = float(value)
-    if not (value > 0 and math.isfinite(value)):
-        raise _err(key, value, "must be > 0")
-    return value
+_SAME = object()   # "show the value itself" for _number
+
+
+def _bounds(integer: bool, gt: Any, ge: Any, lt: Any, le: Any) -> str:
+    if gt is not None and lt is not None and ge is None and le is None:
+        return f"in ({gt}, {lt})"
+    if integer and ge is not None and le is not None and gt is None and lt is None:
+        return f"in {ge}..{le}"
+    return " and ".join(f"{op} {b}" for op, b in ((">", gt), (">=", ge), ("<", lt), ("<=", le))
+                        if b is not None)
+
+
+def _number(key: str, value: Any, *, integer: bool = False, gt: Any = None, ge: Any = None,
+            lt: Any = None, le: Any = None, what: str = "", show: Any = _SAME,
+            why: str | None = None) -> Any:
+    """The one gate every numeric scenario input passes: a real number (never a bool), finite, in range.
+
+    Returns ``int(value)`` when ``integer`` (an ``int`` is then required) and ``float(value)``
+    otherwise.  The :class:`ScenarioError` is ``"{key} = {shown!r}: {what}must be …"`` where
+    ``shown`` is ``show`` when given (the whole ``[i, j, d]`` entry a number came from), else the
+    value (as a float when it is a number, so ``sigma = 0`` reads ``sigma = 0.0``).  ``why``
+    replaces the range wording (not the type wording).
+    """
+    types: tuple[type, ...] = (int, np.integer) if integer else (int, float, np.integer, np.floating)
+    rng = _bounds(integer, gt, ge, lt, le)
+    sp_rng = f" {rng}" if rng else ""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, types):
+        raise _err(key, value if show is _SAME else show,
+                   f"{what}must be {'an integer' if integer else 'a number'}{sp_rng}, got {type(value).__name__}")
+    if integer:
+        num: Any = int(value)
+        finite = True
+    else:
+        try:
+            num = float(value)
+        except OverflowError:             # an int beyond float range
+            num, finite = value, False
+        else:
+            finite = math.isfinite(num)
+    shown = num if show is _SAME else show
+    if not finite:
+        raise _err(key, shown, f"{what}must be a finite number{sp_rng}")
+    if ((gt is not None and not num > gt) or (ge is not None and not num >= ge)
+            or (lt is not None and not num < lt) or (le is not None and not num <= le)):
+        verb = "lie" if rng.startswith("in ") else "be"
+        raise _err(key, shown, why if why is not None else f"{what}must {verb} {rng}")
+    return num
+
+
+def _positive(key: str, value: Any) -> float:
+    return _number(key, value, gt=0)
 
 
 def _points(key: str, value: Any, n: int, dim: int) -> np.ndarray:
+    if not isinstance(value, list) or not all(isinstance(p, list) for p in value):
+        raise _err(key, value, "expected a list of coordinate lists")
+    lengths = {len(p) for p in value}
+    if len(lengths) > 1:                        # ragged: name the first point of the wrong size
+        a = next(a for a, p in enumerate(value) if len(p) != dim)
+        raise _err(f"{key}[{a}]", value[a], f"expected {dim} coordinates (dim = {dim})")
+    shape = (len(value), lengths.pop() if lengths else 0)
+    if shape != (n, dim):
+        raise _err(key, f"shape {shape}", f"expected {n} points of dimension {dim} (n = {n}, dim = {dim})")
+    return np.array([[_number(f"{key}[{a}][{b}]", c, what="a coordinate ") for b, c in enumerate(p)]
+                     for a, p in enumerate(value)], dtype=float).reshape(n, dim)
+
+
+def _edm_realisable(n: int, edges: np.ndarray, desired: np.ndarray, dim: int) -> bool:
+    """fm.edm_realisable, with a Gram matrix too large to diagonalise (δ̃² overflowing) an error."""
     try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise _err(key, value, "expected a list of coordinate lists") from None
-    if arr.shape != (n, dim):
-        raise _err(key, f"shape {arr.shape}", f"expected {n} points of dimension {dim} (n = {n}, dim = {dim})")
-    if not np.all(np.isfinite(arr)):
-        raise _err(key, value, "coordinates must be finite")
-    return arr
+        with np.errstate(over="ignore", invalid="ignore"):
+            return fm.edm_realisable(n, edges, desired, dim)
+    except np.linalg.LinAlgError:
+        raise _err("formation.distances", f"max {float(np.max(desired))!r}",
+                   "the distances are too large to check (their squares overflow)") from None
 
 
 def validate(raw: dict[str, Any], source: str = "") -> Scenario:
@@ -279,19 +340,17 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
             if key != "faults":
                 for sub, v in value.items():
                     if sub not in _TABLES[key]:
-                        raise ScenarioError(f"{key}.{sub}: unknown key; known: {', '.join(_TABLES[key])}")
+                        raise _err(f"{key}.{sub}", v, f"unknown key; known: {', '.join(_TABLES[key])}")
                     _check_type(f"{key}.{sub}", v, _TABLES[key][sub])
         else:
-            raise ScenarioError(f"{key}: unknown key; known keys: {', '.join(list(_TOP) + list(_TABLES))}")
+            raise _err(key, value, f"unknown key; known keys: {', '.join(list(_TOP) + list(_TABLES))}")
     for key, (_, required) in _TOP.items():
         if required and key not in raw:
             raise ScenarioError(f"{key} is required")
 
     warn: list[str] = []
-    n = raw["n"]
-    if n < 2:
-        raise _err("n", n, "need at least 2 agents")
-    dim = raw["dim"]
+    n = _number("n", raw["n"], integer=True, ge=2, why="need at least 2 agents")
+    dim = _number("dim", raw["dim"], integer=True)
     if dim not in (2, 3):
         raise _err("dim", dim, "must be 2 or 3")
     plant = raw["plant"]
@@ -300,13 +359,9 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
     if plant == "unicycle" and dim != 2:
         raise _err("dim", dim, "unicycles live in the plane: dim must be 2")
     dt = _positive("dt", raw["dt"])
-    ticks = raw["ticks"]
-    if ticks < 1:
-        raise _err("ticks", ticks, "must be >= 1")
+    ticks = _number("ticks", raw["ticks"], integer=True, ge=1)
     alpha = _positive("alpha", raw["alpha"])
-    sigma = float(raw["sigma"])
-    if not 0.0 < sigma < 1.0:
-        raise _err("sigma", sigma, "must lie in (0, 1)")
+    sigma = _number("sigma", raw["sigma"], gt=0, lt=1)
     gamma = _positive("gamma", raw["gamma"])
     delta_min = _positive("delta_min", raw["delta_min"])
     u_max = _positive("u_max", raw["u_max"])
@@ -318,10 +373,8 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
     period_ticks = int(round(period))
     if period_ticks < 1 or abs(period - period_ticks) > 1e-6 * max(1.0, period):
         raise _err("Ts", ts, f"must be a whole multiple of dt = {dt} (Ts/dt = {period:.6g})")
-    latency = raw.get("event_latency", 0)
-    if latency < 0:
-        raise _err("event_latency", latency, "must be >= 0 ticks")
-    seed = raw.get("seed", 0)
+    latency = _number("event_latency", raw.get("event_latency", 0), integer=True, ge=0)
+    seed = _number("seed", raw.get("seed", 0), integer=True, ge=0)
 
     # Initial placement.
     init = raw.get("initial")
@@ -335,9 +388,9 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
         if dim != 2:
             raise _err("initial.kind", kind, "a circle placement needs dim = 2")
         radius = _positive("initial.radius", _get(init, "initial", "radius", required=True))
-        start = math.radians(float(init.get("start_angle_deg", 0.0)))
+        start = math.radians(_number("initial.start_angle_deg", init.get("start_angle_deg", 0.0)))
         pts = fm.circle_placement(n, radius, start)
-        headings[:] = math.radians(float(init.get("heading_deg", 0.0)))
+        headings[:] = math.radians(_number("initial.heading_deg", init.get("heading_deg", 0.0)))
     elif kind == "fibonacci_sphere":
         if dim != 3:
             raise _err("initial.kind", kind, "a Fibonacci sphere needs dim = 3")
@@ -346,10 +399,11 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
     else:
         pts = _points("initial.points", _get(init, "initial", "points", required=True), n, dim)
         if "headings_deg" in init:
-            h = np.asarray(init["headings_deg"], dtype=float)
-            if h.shape != (n,):
-                raise _err("initial.headings_deg", init["headings_deg"], f"expected {n} headings")
-            headings = np.radians(h)
+            h = init["headings_deg"]
+            if len(h) != n:
+                raise _err("initial.headings_deg", h, f"expected {n} headings (n = {n})")
+            headings = np.radians(np.array([_number(f"initial.headings_deg[{k}]", v, what="a heading ")
+                                            for k, v in enumerate(h)], dtype=float))
     diff = pts[None] - pts[:, None]
     d0 = np.sqrt((diff * diff).sum(-1)) + np.eye(n)
     if d0.min() <= 0.0:
@@ -388,16 +442,17 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
     if fkind == "v":
         if dim != 2:
             raise _err("formation.kind", fkind, "a V formation needs dim = 2")
-        apex = float(_get(f, "formation", "apex_angle_deg", required=True))
-        if not 0.0 < apex < 360.0:
-            raise _err("formation.apex_angle_deg", apex, "must lie in (0, 360)")
-        arms = _get(f, "formation", "arm_distances", required=True)
-        if not arms or not all(isinstance(a, _NUM) and not isinstance(a, bool) and a > 0 for a in arms):
-            raise _err("formation.arm_distances", arms, "expected a list of positive distances")
+        apex = _number("formation.apex_angle_deg", _get(f, "formation", "apex_angle_deg", required=True),
+                       gt=0, lt=360)
+        arms_raw = _get(f, "formation", "arm_distances", required=True)
+        if not arms_raw:
+            raise _err("formation.arm_distances", arms_raw, "expected a non-empty list of distances")
+        arms = [_number(f"formation.arm_distances[{k}]", a, gt=0, what="an arm distance ")
+                for k, a in enumerate(arms_raw)]
         try:
             target = fm.v_formation(n, apex, arms)
         except ValueError as exc:
-            raise _err("formation.arm_distances", arms, str(exc)) from None
+            raise _err("formation.arm_distances", arms_raw, str(exc)) from None
         desired = fm.distances_from_points(target, edges)
     elif fkind == "points":
         target = _points("formation.points", _get(f, "formation", "points", required=True), n, dim)
@@ -412,14 +467,21 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
         desired = fm.hemisphere_split_distances(pts, edges, cross)
     else:
         triples = _get(f, "formation", "distances", required=True)
-        lookup = {}
-        for t in triples:
+        lookup: dict[tuple[int, int], float] = {}
+        where: dict[tuple[int, int], int] = {}
+        for k, t in enumerate(triples):
+            key = f"formation.distances[{k}]"
             if not (isinstance(t, list) and len(t) == 3):
-                raise _err("formation.distances", t, "each entry is [i, j, distance]")
-            i, j, d = t
-            if not (isinstance(d, _NUM) and d > 0):
-                raise _err("formation.distances", t, "the distance must be > 0")
-            lookup[(min(int(i), int(j)), max(int(i), int(j)))] = float(d)
+                raise _err(key, t, "each entry is [i, j, distance]")
+            i, j = (_number(key, a, integer=True, ge=0, le=n - 1, what=f"agent id {name} ", show=t)
+                    for name, a in (("i", t[0]), ("j", t[1])))
+            if i == j:
+                raise _err(key, t, "i and j must be different agents (a self-loop)")
+            d = _number(key, t[2], gt=0, what="the distance ", show=t)
+            e = (min(i, j), max(i, j))
+            if e in lookup:
+                raise _err(key, t, f"edge {e} is given twice (also formation.distances[{where[e]}])")
+            lookup[e], where[e] = d, k
         missing = [tuple(e) for e in edges.tolist() if tuple(e) not in lookup]
         extra = [e for e in lookup if e not in {tuple(x) for x in edges.tolist()}]
         if missing or extra:
@@ -430,13 +492,13 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
         if bad:
             raise _err("formation.distances", f"triangle {bad[0]}",
                        "no placement realises these distances (triangle inequality broken)")
-        if len(edges) == n * (n - 1) // 2 and not fm.edm_realisable(n, edges, desired, dim):
+        if len(edges) == n * (n - 1) // 2 and not _edm_realisable(n, edges, desired, dim):
             raise _err("formation.distances", "complete graph",
                        f"no placement in R^{dim} realises these distances (not a Euclidean distance matrix)")
     if target is not None and len(edges) == n * (n - 1) // 2:
         pass  # points realise their distances by construction
-    if np.any(desired <= 0):
-        raise _err("formation", fkind, "desired distances must be > 0 (agents would coincide)")
+    if not np.all(np.isfinite(desired)) or np.any(desired <= 0):
+        raise _err("formation", fkind, "desired distances must be finite and > 0 (agents would coincide)")
 
     low = [(int(i), int(j), float(d)) for (i, j), d in zip(edges, desired) if d <= delta_min]
     if low:
@@ -455,10 +517,9 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
         wheel_radius_m=_positive("robot.wheel_radius_m", robot_raw.get("wheel_radius_m", 0.016)),
         base_length_m=_positive("robot.base_length_m", robot_raw.get("base_length_m", 0.105)),
         max_wheel_speed_rad_s=_positive("robot.max_wheel_speed_rad_s", robot_raw.get("max_wheel_speed_rad_s", 12.5)),
-        footprint_radius_m=float(robot_raw.get("footprint_radius_m", default_fp)),
+        footprint_radius_m=_number("robot.footprint_radius_m", robot_raw.get("footprint_radius_m", default_fp),
+                                   ge=0),
     )
-    if robot.footprint_radius_m < 0:
-        raise _err("robot.footprint_radius_m", robot.footprint_radius_m, "must be >= 0")
 
     arena = None
     if "arena" in raw:
@@ -467,9 +528,12 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
             if ax not in raw["arena"]:
                 raise ScenarioError(f"arena.{ax} is required when an arena is given")
             b = raw["arena"][ax]
-            if not (len(b) == 2 and all(isinstance(v, _NUM) for v in b) and b[0] < b[1]):
+            if len(b) != 2:
                 raise _err(f"arena.{ax}", b, "expected [lo, hi] with lo < hi")
-            axes.append((float(b[0]), float(b[1])))
+            lo, hi = (_number(f"arena.{ax}[{k}]", v, what="a bound ") for k, v in enumerate(b))
+            if not lo < hi:
+                raise _err(f"arena.{ax}", b, "expected [lo, hi] with lo < hi")
+            axes.append((lo, hi))
         arena = tuple(axes)
 
     emu_raw = raw.get("emulator", {})
@@ -477,10 +541,9 @@ def validate(raw: dict[str, Any], source: str = "") -> Scenario:
         "phase_timeout_s": _positive("emulator.phase_timeout_s", emu_raw.get("phase_timeout_s", 5.0)),
         "start_timeout_s": _positive("emulator.start_timeout_s", emu_raw.get("start_timeout_s", 30.0)),
         "watchdog_s": _positive("emulator.watchdog_s", emu_raw.get("watchdog_s", 0.5)),
-        "sense_buffer": int(emu_raw.get("sense_buffer", 64)),
+        "sense_buffer": _number("emulator.sense_buffer", emu_raw.get("sense_buffer", 64), integer=True,
+                                ge=latency + 1, why=f"must hold at least event_latency + 1 = {latency + 1} ticks"),
     }
-    if emulator["sense_buffer"] < latency + 1:
-        raise _err("emulator.sense_buffer", emulator["sense_buffer"], f"must hold at least event_latency + 1 = {latency + 1} ticks")
 
     if plant == "unicycle":
         initial_pose = np.column_stack([pts, headings])

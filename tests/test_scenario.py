@@ -62,16 +62,15 @@ def test_unknown_key_in_a_table():
     assert "graph.colour" in msg and "unknown key" in msg
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "swarm/scenario.py validate(): unknown-key errors name only the key "
-    "(f'{key}: unknown key; known keys: …'), not its value, although the module docstring "
-    "promises 'Unknown keys, wrong types and impossible values are ScenarioError naming the key "
-    "and the value'"))
 @pytest.mark.parametrize("table", [None, "graph"])
 def test_unknown_key_message_names_the_value(table):
+    """Was a bug: unknown-key errors named the key only, not its value."""
     r = base()
     (r if table is None else r[table])["colour"] = "crimson"
-    assert "crimson" in error_of(r)
+    msg = error_of(r)
+    key = "colour" if table is None else f"{table}.colour"
+    assert "crimson" in msg
+    assert msg.startswith(f"{key} = 'crimson': unknown key")
 
 
 # ---------------------------------------------------------------- wrong types
@@ -296,7 +295,7 @@ def test_non_positive_desired_distance():
     r = base()
     r["formation"]["distances"] = [[0, 1, 0.0], [0, 2, 1.0], [1, 2, 1.0]]
     msg = error_of(r)
-    assert msg.startswith("formation.distances = [0, 1, 0.0]") and "> 0" in msg
+    assert msg.startswith("formation.distances[0] = [0, 1, 0.0]: the distance must be > 0")
 
 
 def test_ts_not_a_multiple_of_dt():
@@ -493,7 +492,7 @@ def test_builtin_names():
     assert S.builtin_names() == ["paper-complete", "paper-cycle", "paper-sphere-200", "small-triangle"]
 
 
-# ------------------------------------------------------- bugs (xfail strict)
+# ------------------------------------- wrong types and bad numbers (were bugs)
 
 def _distances(triples):
     r = base()
@@ -501,59 +500,178 @@ def _distances(triples):
     return r
 
 
-@pytest.mark.parametrize("raw_fn, why", [
-    pytest.param(lambda: _distances([[0, 1, True], [0, 2, 1.0], [1, 2, 1.0]]), "bool distance",
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "swarm/scenario.py validate(), kind 'distances': isinstance(True, int) passes the "
-                     "'d > 0' check, so [0, 1, true] is accepted as δ̃ = 1.0"))),
-    pytest.param(lambda: _distances([[0, 1.7, 1.0], [0, 2, 1.0], [1, 2, 1.0]]), "float agent id",
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "swarm/scenario.py validate(), kind 'distances': agent ids go through int(), so "
-                     "[0, 1.7, 1.0] silently means edge (0, 1)"))),
-    pytest.param(lambda: _distances([[0, "1", 1.0], [0, 2, 1.0], [1, 2, 1.0]]), "string agent id",
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "swarm/scenario.py validate(), kind 'distances': int('1') accepts a string id"))),
-    pytest.param(lambda: dict(base(), graph={"kind": "edges", "edges": [[0, 1], [1.5, 2], [0, 2]]}),
-                 "float edge endpoint",
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "swarm/graph.py normalise_edges: int(v) truncates, so graph.edges [1.5, 2] "
-                     "silently becomes (1, 2)"))),
-    pytest.param(lambda: dict(base(), arena={"x": [False, True], "y": [-1.0, 1.0]}), "bool arena bounds",
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "swarm/scenario.py validate(), [arena]: isinstance(v, (int, float)) admits bools, "
-                     "so x = [false, true] is the box [0, 1]"))),
-    pytest.param(lambda: dict(base(), robot={"footprint_radius_m": math.nan}), "nan footprint",
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "swarm/scenario.py validate(), [robot]: footprint_radius_m is only checked "
-                     "'< 0', so nan is accepted (and collision tallies silently never fire)"))),
+@pytest.mark.parametrize("raw_fn, why, prefix, fragment", [
+    # isinstance(True, int) used to pass 'd > 0': [0, 1, true] was δ̃ = 1.0
+    (lambda: _distances([[0, 1, True], [0, 2, 1.0], [1, 2, 1.0]]), "bool distance",
+     "formation.distances[0] = [0, 1, True]", "the distance must be a number > 0, got bool"),
+    (lambda: _distances([[0, 1, 1.0], [0, 2, 1.0], [1, 2, True]]), "bool distance, last entry",
+     "formation.distances[2] = [1, 2, True]", "the distance must be a number > 0, got bool"),
+    # agent ids went through int(): [0, 1.7, 1.0] silently meant edge (0, 1), and int('1') parsed
+    (lambda: _distances([[0, 1.7, 1.0], [0, 2, 1.0], [1, 2, 1.0]]), "float agent id",
+     "formation.distances[0] = [0, 1.7, 1.0]", "agent id j must be an integer in 0..2, got float"),
+    (lambda: _distances([[0, "1", 1.0], [0, 2, 1.0], [1, 2, 1.0]]), "string agent id",
+     "formation.distances[0] = [0, '1', 1.0]", "agent id j must be an integer in 0..2, got str"),
+    (lambda: _distances([[False, 1, 1.0], [0, 2, 1.0], [1, 2, 1.0]]), "bool agent id",
+     "formation.distances[0] = [False, 1, 1.0]", "agent id i must be an integer in 0..2, got bool"),
+    # swarm/graph.py normalise_edges: int(v) truncated graph.edges [1.5, 2] to (1, 2)
+    (lambda: dict(base(), graph={"kind": "edges", "edges": [[0, 1], [1.5, 2], [0, 2]]}),
+     "float edge endpoint", "graph.edges = [[0, 1], [1.5, 2], [0, 2]]",
+     "edge [1.5, 2]: endpoint 1.5 is not an integer agent id"),
+    (lambda: dict(base(), graph={"kind": "edges", "edges": [[0, 1], [True, 2], [0, 2]]}),
+     "bool edge endpoint", "graph.edges = [[0, 1], [True, 2], [0, 2]]",
+     "endpoint True is not an integer agent id"),
+    (lambda: dict(base(), graph={"kind": "edges", "edges": [[0, 1], "12", [0, 2]]}),
+     "string edge", "graph.edges = [[0, 1], '12', [0, 2]]", "edge '12' must be a pair of agent ids"),
+    # [arena]: isinstance(v, (int, float)) admitted bools, so x = [false, true] was the box [0, 1]
+    (lambda: dict(base(), arena={"x": [False, True], "y": [-1.0, 1.0]}), "bool arena bounds",
+     "arena.x[0] = False", "a bound must be a number, got bool"),
+    # [robot]: footprint_radius_m was only checked '< 0', so nan passed (collisions never tallied)
+    (lambda: dict(base(), robot={"footprint_radius_m": math.nan}), "nan footprint",
+     "robot.footprint_radius_m = nan", "must be a finite number >= 0"),
 ])
-def test_wrong_types_that_slip_through(raw_fn, why):
-    error_of(raw_fn())
+def test_wrong_types_that_slip_through(raw_fn, why, prefix, fragment):
+    msg = error_of(raw_fn())
+    assert msg.startswith(prefix + ": "), (why, msg)
+    assert fragment in msg, (why, msg)
 
 
-@pytest.mark.parametrize("raw_fn, key", [
-    pytest.param(lambda: _distances([[0, "a", 1.0], [0, 2, 1.0], [1, 2, 1.0]]), "formation.distances",
-                 marks=pytest.mark.xfail(strict=True, raises=ValueError, reason=(
-                     "swarm/scenario.py validate(), kind 'distances': int('a') raises a bare "
-                     "ValueError, not ScenarioError (the CLI, which catches ScenarioError, prints a "
-                     "traceback)"))),
-    pytest.param(lambda: dict(base(), initial=dict(base()["initial"], headings_deg=["a", "b", "c"])),
-                 "initial.headings_deg",
-                 marks=pytest.mark.xfail(strict=True, raises=ValueError, reason=(
-                     "swarm/scenario.py validate(): np.asarray(init['headings_deg'], dtype=float) "
-                     "raises a bare ValueError for non-numbers, not ScenarioError"))),
-    pytest.param(lambda: _distances([[0, 1, math.inf], [0, 2, 1.0], [1, 2, 1.0]]), "formation.distances",
-                 marks=pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError, reason=(
-                     "swarm/scenario.py validate(), kind 'distances': an infinite δ̃ passes 'd > 0' and "
-                     "reaches swarm/formation.py edm_realisable, whose eigvalsh raises LinAlgError "
-                     "('Eigenvalues did not converge') instead of a ScenarioError"))),
+@pytest.mark.parametrize("raw_fn, key, prefix, fragment", [
+    # int('a') raised a bare ValueError (the CLI, which catches ScenarioError, printed a traceback)
+    (lambda: _distances([[0, "a", 1.0], [0, 2, 1.0], [1, 2, 1.0]]), "formation.distances",
+     "formation.distances[0] = [0, 'a', 1.0]", "agent id j must be an integer in 0..2, got str"),
+    # np.asarray(headings_deg, dtype=float) raised a bare ValueError
+    (lambda: dict(base(), initial=dict(base()["initial"], headings_deg=["a", "b", "c"])),
+     "initial.headings_deg", "initial.headings_deg[0] = 'a'", "a heading must be a number, got str"),
+    # an infinite δ̃ passed 'd > 0' and reached formation.edm_realisable: LinAlgError
+    (lambda: _distances([[0, 1, math.inf], [0, 2, 1.0], [1, 2, 1.0]]), "formation.distances",
+     "formation.distances[0] = [0, 1, inf]", "the distance must be a finite number > 0"),
+    # finite distances whose squares overflow: eigvalsh would not converge either
+    (lambda: _distances([[0, 1, 1e200], [0, 2, 1e200], [1, 2, 1e200]]), "formation.distances",
+     "formation.distances = 'max 1e+200'", "too large"),
 ])
-def test_bad_values_raise_scenario_error_naming_the_key(raw_fn, key):
+def test_bad_values_raise_scenario_error_naming_the_key(raw_fn, key, prefix, fragment):
     raw = raw_fn()
     try:
         with np.errstate(invalid="ignore"):
             validate_quiet(raw)
     except ScenarioError as exc:
-        assert key in str(exc)
+        msg = str(exc)
+        assert key in msg
+        assert msg.startswith(prefix + ": ") and fragment in msg, msg
         return
     pytest.fail("accepted")
+
+
+def _set(path: str, value):
+    """base() with ``path`` (``key``, ``table.key`` or ``table.key[i]``) set to ``value``."""
+    r = base()
+    if path.startswith("arena."):
+        r["arena"] = {"x": [-5.0, 5.0], "y": [-5.0, 5.0]}
+    if path.startswith("initial.headings_deg"):
+        r["initial"]["headings_deg"] = [0.0, 0.0, 0.0]
+    head, _, idx = path.partition("[")
+    parts = head.split(".")
+    node = r
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    index = [int(k) for k in idx.rstrip("]").split("][")] if idx else []
+    if not index:
+        node[parts[-1]] = value
+        return r
+    node = node[parts[-1]]
+    for k in index[:-1]:
+        node = node[k]
+    node[index[-1]] = value
+    return r
+
+
+# Every number in the schema goes through one gate: not a bool, finite, in range.
+_FLOATS = ["dt", "alpha", "sigma", "Ts", "delta_min", "gamma", "u_max",
+           "robot.l_m", "robot.wheel_radius_m", "robot.base_length_m", "robot.max_wheel_speed_rad_s",
+           "robot.footprint_radius_m", "emulator.phase_timeout_s", "emulator.start_timeout_s",
+           "emulator.watchdog_s", "initial.headings_deg[1]", "arena.x[1]", "arena.y[0]"]
+
+
+@pytest.mark.parametrize("path", _FLOATS)
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_every_number_must_be_finite(path, value):
+    msg = error_of(_set(path, value))
+    assert msg.startswith(f"{path} = {value!r}: "), msg
+    assert "must be a finite number" in msg
+
+
+@pytest.mark.parametrize("path", _FLOATS[7:] + ["initial.points[1][0]", "formation.distances[1][2]"])
+@pytest.mark.parametrize("value", [True, False])
+def test_no_number_may_be_a_bool(path, value):
+    """Top-level keys are covered by test_wrong_type_top_level; these are the nested numbers."""
+    msg = error_of(_set(path, value))
+    shown = "[0, 2, " + repr(value) + "]" if path.startswith("formation.distances") else repr(value)
+    key = "formation.distances[1]" if path.startswith("formation.distances") else path
+    assert msg.startswith(f"{key} = {shown}: "), msg
+    assert "bool" in msg
+
+
+def test_circle_and_v_numbers_are_checked():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ScenarioWarning)
+        raw, _ = S.read_raw("paper-complete")
+    for table, key, value, prefix, fragment in [
+        ("initial", "start_angle_deg", math.inf, "initial.start_angle_deg = inf", "finite"),
+        ("initial", "heading_deg", math.nan, "initial.heading_deg = nan", "finite"),
+        ("initial", "radius", math.nan, "initial.radius = nan", "finite number > 0"),
+        ("formation", "apex_angle_deg", math.nan, "formation.apex_angle_deg = nan", "(0, 360)"),
+        ("formation", "apex_angle_deg", 400, "formation.apex_angle_deg = 400.0", "must lie in (0, 360)"),
+        ("formation", "arm_distances", [0.2, math.inf, 1.0], "formation.arm_distances[1] = inf",
+         "an arm distance must be a finite number > 0"),
+        ("formation", "arm_distances", [0.2, True, 1.0], "formation.arm_distances[1] = True",
+         "got bool"),
+        ("formation", "arm_distances", [], "formation.arm_distances = []", "non-empty"),
+    ]:
+        r = copy.deepcopy(raw)
+        r[table][key] = value
+        msg = error_of(r)
+        assert msg.startswith(prefix + ": ") and fragment in msg, msg
+
+
+@pytest.mark.parametrize("triples, prefix, fragment", [
+    ([[0, 3, 1.0], [0, 2, 1.0], [1, 2, 1.0]], "formation.distances[0] = [0, 3, 1.0]", "must lie in 0..2"),
+    ([[0, -1, 1.0], [0, 2, 1.0], [1, 2, 1.0]], "formation.distances[0] = [0, -1, 1.0]", "must lie in 0..2"),
+    ([[1, 1, 1.0], [0, 2, 1.0], [1, 2, 1.0]], "formation.distances[0] = [1, 1, 1.0]", "self-loop"),
+    ([[0, 1, 1.0], [1, 0, 2.0], [0, 2, 1.0], [1, 2, 1.0]], "formation.distances[1] = [1, 0, 2.0]",
+     "edge (0, 1) is given twice (also formation.distances[0])"),
+    ([[0, 1], [0, 2, 1.0], [1, 2, 1.0]], "formation.distances[0] = [0, 1]", "each entry is [i, j, distance]"),
+])
+def test_distance_entries_are_checked_one_by_one(triples, prefix, fragment):
+    msg = error_of(_distances(triples))
+    assert msg.startswith(prefix + ": ") and fragment in msg, msg
+
+
+def test_integers_and_seed():
+    msg = error_of(_set("seed", -1))
+    assert msg.startswith("seed = -1: ") and ">= 0" in msg
+    msg = error_of(_set("emulator.sense_buffer", True))
+    assert msg.startswith("emulator.sense_buffer = True: ")
+    msg = error_of(_set("alpha", 10 ** 400))             # an int beyond float range
+    assert msg.startswith("alpha = 1000") and "finite number > 0" in msg
+
+
+def test_points_entries_are_checked():
+    msg = error_of(_set("initial.points", [[0.0, 0.0], [1.0, math.nan], [0.0, 1.0]]))
+    assert msg.startswith("initial.points[1][1] = nan: a coordinate must be a finite number")
+    msg = error_of(_set("initial.points", [[0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0]]))
+    assert msg.startswith("initial.points[1] = [1.0, 0.0, 0.0]: expected 2 coordinates (dim = 2)")
+    msg = error_of(_set("initial.points", [[0.0, 0.0], 5, [0.0, 1.0]]))
+    assert msg.startswith("initial.points = [[0.0, 0.0], 5, [0.0, 1.0]]: expected a list of coordinate lists")
+
+
+def test_normalise_edges_refuses_non_integer_endpoints():
+    from swarm import graph as gr
+    for pairs, fragment in [([(0, 1.5)], "endpoint 1.5 is not an integer agent id"),
+                            ([(0, True)], "endpoint True is not an integer agent id"),
+                            ([(0, "1")], "endpoint '1' is not an integer agent id"),
+                            ([3], "edge 3 must be a pair"), (["01"], "edge '01' must be a pair"),
+                            ([(0, 1, 2)], "must be a pair")]:
+        with pytest.raises(ValueError) as exc:
+            gr.normalise_edges(pairs, 3)
+        assert fragment in str(exc.value)
+    assert gr.normalise_edges(np.array([[1, 0], [2, 1]]), 3).tolist() == [[0, 1], [1, 2]]
