@@ -264,6 +264,7 @@ class Agent:
             if m is None:
                 raise WorldLost(f"agent {self.i}: the world vanished; exiting")
             if m["end"]:
+                self.report()
                 return
             if m["phase"] == 1:
                 ok = self.phase1(m["k"], m["seqs"])
@@ -284,6 +285,7 @@ class Agent:
                 if m is None:
                     raise WorldLost(f"agent {self.i}: the world vanished; exiting")
                 if m["end"]:
+                    self.report()
                     return
             except queue.Empty:
                 pass
@@ -328,6 +330,18 @@ class Agent:
             return m["k"], np.array(p), float(m["theta"]), np.array(r, dtype=float).reshape(len(self.nbrs), self.sc.dim)
         self.stats.sense_failures += 1
         return None
+
+    def report(self) -> None:
+        """Send the end-of-run statistics to the world (fault counters, loop stats)."""
+        counters = getattr(self.t, "fault_counters", None)
+        st = self.stats
+        periods = st.periods_s
+        self.t.put(f"stats/{self.i}", msg.encode(
+            "stats", i=self.i, faults=counters.to_dict() if counters is not None else {},
+            agent={"ticks": st.ticks, "events_published": st.events_published,
+                   "events_applied": st.events_applied, "event_wait_timeouts": st.event_wait_timeouts,
+                   "sense_failures": st.sense_failures, "periods": len(periods)},
+            messages=self.dec.to_dict()))
 
     def close(self) -> None:
         for h in reversed(self._handles):

@@ -18,6 +18,8 @@ cmd         agent i → world, end of phase 2: ``i``, ``k``, ``u`` (SI input),
             ``cmd`` (v, ω or zeros), ``tau1``, ``tau2``, ``qp`` (flags),
             and telemetry ``u_bar``, ``e``, ``thr``, ``lhs``
 state       world → recorders/viewers: ``k``, ``t``, ``pose`` (flat), ``n``
+stats       agent i → world at the end of the run: fault counters, loop
+            statistics, rejected messages
 ==========  ============================================================
 """
 
@@ -37,6 +39,7 @@ _INT = (int,)
 _NUM = (int, float)
 _LIST = (list,)
 _BOOL = (bool,)
+_DICT = (dict,)
 
 SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
     "clock": {"k": _INT, "t": _NUM, "phase": _INT, "seqs": _LIST, "end": _BOOL},
@@ -47,6 +50,7 @@ SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
     "cmd": {"i": _INT, "k": _INT, "u": _LIST, "cmd": _LIST, "tau1": _BOOL, "tau2": _BOOL, "qp": _BOOL,
             "u_bar": _LIST, "e": _NUM, "thr": _NUM, "lhs": _NUM},
     "state": {"k": _INT, "t": _NUM, "n": _INT, "pose": _LIST},
+    "stats": {"i": _INT, "faults": _DICT, "agent": _DICT, "messages": _DICT},
 }
 
 

@@ -73,6 +73,7 @@ class World:
         self._last_cmd_time = np.full(n, -np.inf)
         self._held = np.zeros((n, 2 if sc.unicycle else sc.dim))
         self._periods: list[float] = []
+        self.agent_reports: dict[int, dict] = {}           # end-of-run stats per agent
         self.qp_counts: dict[int, tuple[int, int, int]] = {}   # agent -> (solves, fallbacks, infeasible)
 
     # -- callbacks ---------------------------------------------------------------
@@ -133,6 +134,15 @@ class World:
                 self._cmds[i] = m
                 self._lock.notify_all()
 
+    def _on_stats(self, key: str, payload: bytes) -> None:
+        i = msg.sender_of(key, "stats/")
+        m = self.dec.decode("stats", payload, key, sender=i)
+        if m is None or not 0 <= i < self.sc.n:
+            return
+        with self._lock:
+            self.agent_reports[i] = m
+            self._lock.notify_all()
+
     def _on_alive(self, key: str, alive: bool) -> None:
         i = msg.sender_of(key, "alive/")
         if i is None or not 0 <= i < self.sc.n:
@@ -156,6 +166,7 @@ class World:
         self._handles.append(self.t.queryable("sense/*", self._on_sense))
         self._handles.append(self.t.subscribe("ready/*", self._on_ready))
         self._handles.append(self.t.subscribe("cmd/*", self._on_cmd))
+        self._handles.append(self.t.subscribe("stats/*", self._on_stats))
         self._handles.append(self.t.watch_liveliness("alive/*", self._on_alive, history=True))
         self._handles.append(self.t.liveliness_token("alive/world"))
 
@@ -321,6 +332,18 @@ class World:
             self._clock(self.k, 0, end=True)
         except Exception as exc:
             log.warning("could not announce the end of the run: %s", exc)
+        deadline = time.monotonic() + 2.0     # collect the agents' end-of-run reports
+        with self._lock:
+            while time.monotonic() < deadline and not all(self.agent_reports.get(i) for i in
+                                                          np.flatnonzero(self.alive)):
+                self._lock.wait(0.05)
+            reports = dict(self.agent_reports)
+        from swarm.transport.faulty import FaultCounters
+        if any(r["faults"] for r in reports.values()):
+            self.rec.extra["faults"] = FaultCounters.merge(*[r["faults"] for r in reports.values()
+                                                             if r["faults"]]).to_dict()
+        self.rec.extra["agent_reports"] = {str(i): {"agent": r["agent"], "messages": r["messages"]}
+                                           for i, r in sorted(reports.items())}
         self.rec.extra["messages"] = self.dec.to_dict()
         self.rec.extra["agents"] = {"state_changes": self.state_log, "timeouts": self.timeouts.tolist(),
                                     "alive_at_end": self.alive.tolist()}
