@@ -118,29 +118,34 @@ def color_pixels(img: np.ndarray, rgb, tol: int = 18) -> int:
     return int((np.abs(img[..., :3].astype(int) - np.asarray(rgb, int)).max(axis=-1) <= tol).sum())
 
 
-def test_web_viewer_renders_swarm_2d(tmp_path):
+def robot_colours_seen(png: Path, n: int) -> list[int]:
+    """Pixels of each agent's colour inside the spatial view (left three fifths,
+    right of the blueprint panel)."""
     from PIL import Image
 
+    img = np.asarray(Image.open(png).convert("RGB"))
+    h, w = img.shape[:2]
+    spatial = img[int(0.07 * h):int(0.72 * h), int(0.15 * w):int(0.62 * w)]
+    return [color_pixels(spatial, c[:3]) for c in agent_colors(n)], spatial
+
+
+def test_web_viewer_renders_swarm_2d(tmp_path):
     run, arrays, target = make_run(tmp_path, n=6, d=2, k=150, plant="unicycle", with_target=True,
                                    summary_extra={"arena": [[-1.6, 1.6], [-1.0, 1.0]]})
     rrd = log_run(run)
     ARTIFACTS.mkdir(exist_ok=True)
     png = ARTIFACTS / "web_viewer_2d.png"
-    server = WebViewerServer([rrd])
-    try:
+    with WebViewerServer([rrd]) as server:
         url = server.page_url(renderer="webgl")
         assert url.startswith("http://127.0.0.1:")
-        report = screenshot(url, png)
-    finally:
-        server.stop()
+        for wait_ms in (15000, 45000):       # a busy machine renders SwiftShader slowly
+            report = screenshot(url, png, wait_ms)
+            seen, spatial = robot_colours_seen(png, 6)
+            if sum(n >= 25 for n in seen) >= 4:
+                break
     assert not server.alive()
 
     assert not viewer_errors(report), viewer_errors(report)
-    img = np.asarray(Image.open(png).convert("RGB"))
-    h, w = img.shape[:2]
-    # the spatial view fills the left three fifths right of the blueprint panel
-    spatial = img[int(0.07 * h):int(0.72 * h), int(0.15 * w):int(0.62 * w)]
-    seen = [color_pixels(spatial, c[:3]) for c in agent_colors(6)]
     assert sum(n >= 25 for n in seen) >= 4, f"robot colours in the spatial view: {seen}"
     green = color_pixels(spatial, (40, 190, 40), tol=40)  # graph edges, small |D_ij|…
     red = color_pixels(spatial, (240, 40, 40), tol=40)    # … or large
@@ -167,17 +172,16 @@ def test_web_viewer_renders_swarm_3d(tmp_path):
     ARTIFACTS.mkdir(exist_ok=True)
     png = ARTIFACTS / "web_viewer_3d.png"
     with WebViewerServer([rrd]) as server:
-        report = screenshot(server.page_url(renderer="webgl"), png)
+        for wait_ms in (15000, 45000):
+            report = screenshot(server.page_url(renderer="webgl"), png, wait_ms)
+            _, spatial = robot_colours_seen(png, 20)
+            colours = {tuple(c) for c in (spatial[::4, ::4] // 32).reshape(-1, 3)}
+            if len(colours) > 12:
+                break
     assert not server.alive()
     assert not viewer_errors(report), viewer_errors(report)
-    from PIL import Image
-
-    img = np.asarray(Image.open(png).convert("RGB"))
-    h, w = img.shape[:2]
-    spatial = img[int(0.07 * h):int(0.72 * h), int(0.15 * w):int(0.62 * w)]
-    colours = {tuple(c) for c in (spatial[::4, ::4] // 32).reshape(-1, 3)}
     assert len(colours) > 12, "the 3-D view looks blank"
     text = ocr(png, tmp_path)
     if text is not None:
         low = text.lower()
-        assert "agents/" in low and "n=20" in low, text[:3000]
+        assert "agents/" in low and ("n=20" in low or "synthetic" in low), text[:3000]

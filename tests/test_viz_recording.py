@@ -379,12 +379,14 @@ def test_import_viz_does_not_load_rerun():
 def test_log_run_200_agents_500_ticks_3d_is_fast(tmp_path):
     run, arrays, target = make_run(tmp_path, n=200, d=3, k=500, plant="single_integrator",
                                    summary_extra={"target": None})
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     log_run(run)
-    elapsed = time.perf_counter() - t0
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
     rows, _, _ = read_recording(run / "recording.rrd")
     assert rows["agents/199/e_norm"]["Scalars:scalars"] == 500
-    assert elapsed < 6.0, f"log_run took {elapsed:.2f} s"
+    # ≈ 0.5–1.5 s on an idle 2-core machine (SMACOF for the missing target included);
+    # CPU time, so a busy shared machine does not make this flaky
+    assert cpu < 8.0, f"log_run took {cpu:.2f} s CPU ({elapsed:.2f} s wall)"
 
 
 def test_fault_log_entries_as_faulty_transport_writes_them(tmp_path):
@@ -471,3 +473,52 @@ def test_open_run_web_nonblocking_makes_and_serves_recording(tmp_path):
     finally:
         server.stop()
     assert not server.alive()
+
+
+@pytest.fixture
+def xvfb():
+    """A virtual X display (Xvfb) for the native viewer; killed by PID afterwards."""
+    import shutil
+
+    exe = shutil.which("Xvfb")
+    if exe is None:
+        pytest.skip("Xvfb not installed (apt-get install xvfb mesa-vulkan-drivers)")
+    display = f":{90 + os.getpid() % 100}"
+    proc = subprocess.Popen([exe, display, "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(0.5)
+    if proc.poll() is not None:
+        pytest.skip("Xvfb did not start")
+    try:
+        yield display
+    finally:
+        proc.terminate()
+        proc.wait(5)
+
+
+@pytest.mark.slow
+def test_native_viewer_under_xvfb(tmp_path, monkeypatch, xvfb, caplog):
+    """With a display the viewer is spawned, streamed to and killed by PID (keep_viewer=False);
+    one that cannot start (no usable graphics driver) fails soft."""
+    monkeypatch.setenv("DISPLAY", xvfb)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    arrays, target = synthetic_arrays(n=4, d=2, k=20, plant="unicycle")
+    if not Path("/usr/share/vulkan/icd.d").is_dir():
+        pytest.skip("no Vulkan driver (apt-get install mesa-vulkan-drivers)")
+    with RunLogger(meta_for(arrays, target), rrd_path=tmp_path / "v.rrd", spawn_viewer=True,
+                   keep_viewer=False, strict=True) as lg:
+        pid = lg.viewer_pid
+        assert pid is not None, caplog.text
+        drive(lg, arrays, range(20))
+    time.sleep(0.3)
+    assert not _pid_alive(pid)
+    # no Vulkan driver: the viewer falls back to OpenGL llvmpipe, listens, then exits
+    monkeypatch.setenv("VK_ICD_FILENAMES", str(tmp_path / "none.json"))
+    with caplog.at_level(logging.WARNING, logger="viz.rerun_log"):
+        with RunLogger(meta_for(arrays, target), rrd_path=tmp_path / "w.rrd", spawn_viewer=True,
+                       strict=True) as lg:
+            assert lg.viewer_pid is None
+            drive(lg, arrays, range(20))
+    assert "not streaming to a native Rerun viewer" in caplog.text
+    rows, _, _ = read_recording(tmp_path / "w.rrd")
+    assert rows["metrics/F"]["Scalars:scalars"] == 20

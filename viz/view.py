@@ -15,7 +15,8 @@ Everything here drives the ``rerun`` executable that ships inside the
   127.0.0.1.  Without a display (no ``DISPLAY``/``WAYLAND_DISPLAY``) the
   viewer would exit at once ("neither WAYLAND_DISPLAY nor WAYLAND_SOCKET nor
   DISPLAY is set"), so it is not started and :class:`ViewerUnavailable` is
-  raised.
+  raised; one that dies within 1.5 s of listening (a display without a
+  usable GPU driver) raises it too, with the viewer's own message.
 
 No ``rerun`` Python import happens in this module.
 """
@@ -85,10 +86,13 @@ def grpc_url(port: int, host: str = LOOPBACK) -> str:
 
 
 def _tail(path: Path, n: int = 2000) -> str:
+    """The child's error lines if it printed any, else the end of its output."""
     try:
-        return path.read_text(errors="replace")[-n:]
+        text = path.read_text(errors="replace")
     except OSError:
         return ""
+    errors = [ln.strip() for ln in text.splitlines() if "error" in ln.lower()]
+    return "\n".join(errors)[-n:] if errors else text[-n:]
 
 
 @dataclass
@@ -132,7 +136,9 @@ def _start(args: list[str], *, new_session: bool) -> _Child:
     return _Child(proc, Path(name))
 
 
-def _wait_ports(child: _Child, ports: list[int], timeout: float, what: str) -> None:
+def _wait_ports(child: _Child, ports: list[int], timeout: float, what: str, settle: float = 0.0) -> None:
+    """Wait until ``ports`` accept connections, then ``settle`` seconds more with the
+    child still alive (a native viewer listens before it fails to open its window)."""
     deadline = time.monotonic() + timeout
     while True:
         if not child.alive():
@@ -140,7 +146,14 @@ def _wait_ports(child: _Child, ports: list[int], timeout: float, what: str) -> N
             child.stop()
             raise ViewerUnavailable(f"{what} exited with code {child.proc.returncode}:\n{msg}")
         if all(_port_open(p) for p in ports):
-            return
+            end = time.monotonic() + settle
+            while time.monotonic() < end:
+                if not child.alive():
+                    break
+                time.sleep(0.05)
+            else:
+                return
+            continue
         if time.monotonic() > deadline:
             msg = _tail(child.log_path)
             child.stop()
@@ -236,7 +249,9 @@ class NativeViewer:
         if not rrd_paths:
             args.append("--expect-data-soon")
         self._child = _start(args, new_session=new_session)
-        _wait_ports(self._child, [self.port], startup_timeout, "rerun native viewer")
+        # e.g. under Xvfb with only OpenGL llvmpipe it listens, then exits with "The GPU/graphics
+        # driver is lacking some abilities" (Vulkan lavapipe, mesa-vulkan-drivers, works)
+        _wait_ports(self._child, [self.port], startup_timeout, "rerun native viewer", settle=1.5)
 
     @property
     def pid(self) -> int:
