@@ -1,0 +1,581 @@
+"""The bare-Zenoh floor of a lockstep round: the emulator's messages, no control work.
+
+A world process and N agent processes exchange *exactly the messages of one
+lockstep round* of :mod:`world.world` / :mod:`agents.agent` and wait exactly
+where those wait, but compute nothing:
+
+* world (the router session, ``listen``): puts ``clock`` phase 1 (with the
+  latest event seq of every agent), waits for every ``ready/<i>``, puts
+  ``clock`` phase 2, waits for every ``cmd/<i>``, puts ``state``;
+  it answers ``get`` on ``sense/<i>`` with a ``sense`` reply of the real size
+  (own point, heading, one relative position per neighbour);
+* agent i (a client): on phase 1 ``get``s ``sense/<i>``, puts ``event/<i>``
+  when it "triggers" (a fixed fraction: at ticks with (k + i) % every == 0,
+  k ≥ 1, so 1/every of the agents fire each tick), then ``ready/<i>``; on
+  phase 2 waits for the events of its neighbours that the clock announces,
+  then puts ``cmd/<i>``;
+* the same keys under ``swarm/<run>/``, payloads built with
+  :func:`swarm.messages.encode` with dummy values of the real shapes, the
+  same :class:`~swarm.transport.zenoh_backend.ZenohTransport` settings
+  (:func:`swarm.emulate.open_transport`, so ``SWARM_ZENOH_RUNTIME`` is
+  honoured the same way), liveliness tokens ``alive/<i>`` and ``alive/world``;
+* the same process layout: the world is one process, the agents are forked
+  by one host process that has not imported zenoh; every child opens its own
+  session after the fork and closes it explicitly.
+
+The scenario (name or TOML path plus ``--set`` overrides) only supplies N, the
+neighbour lists and the dimensions.  :func:`run_floor` launches and supervises
+both processes by PID (:class:`swarm.launcher.Supervisor`) and returns the
+world's result (ticks, wall_s from tick 0, startup_s, per-tick percentiles,
+timeouts) plus the PSS of the agent processes sampled mid-run.
+
+Usage (normally through ``swarm bench``)::
+
+    .venv/bin/python bench/floor.py run paper-complete --ticks 300
+    .venv/bin/python bench/floor.py run paper-sphere-200 --ticks 40 --runtime compact
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+_ROOT = Path(__file__).resolve().parents[1]
+if str(_ROOT) not in sys.path:
+    sys.path.insert(0, str(_ROOT))
+
+EVERY_DEFAULT = 5
+#: the world gives up after this many ticks in a row with a phase timeout (a stalled session)
+STALL_TICKS = 2
+
+
+# --------------------------------------------------------------------------- shapes
+
+
+def _shapes(scenario: str, sets: list[str]):
+    from swarm.emulate import load_scenario
+    sc = load_scenario(scenario, sets)
+    nbrs = [[int(j) for j in sc.neighbours[i]] for i in range(sc.n)]
+    pose_dim = 3 if sc.unicycle else sc.dim
+    return sc, nbrs, pose_dim
+
+
+def _open(run: str, **kw):
+    """The emulator's transport (:func:`swarm.emulate.open_transport`); ``SWARM_FLOOR_DIRECT=1`` (an
+    experiment knob, not the emulator's setting) runs the callbacks on Zenoh's thread instead."""
+    from swarm.emulate import open_transport
+    t = open_transport(run, **kw)
+    if os.environ.get("SWARM_FLOOR_DIRECT") == "1":
+        t._direct = True
+    return t
+
+
+def _fires(i: int, k: int, every: int) -> bool:
+    return every > 0 and k >= 1 and (k + i) % every == 0
+
+
+# --------------------------------------------------------------------------- world
+
+
+def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: int, out: str,
+               every: int = EVERY_DEFAULT) -> int:
+    import msgpack
+    from swarm import messages as msg
+    sc, nbrs, pose_dim = _shapes(scenario, sets)
+    n, dim = sc.n, sc.dim
+    timeout = sc.emulator["phase_timeout_s"]
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, stop)
+    t = _open(run, listen=[listen], router=True, open_timeout_s=sc.emulator["start_timeout_s"])
+    cond = threading.Condition()
+    state = {"k": 0, "ready": set(), "cmds": set(), "alive": set()}
+    seqs = [0] * n
+    # Dummy values of the real shapes: floats stay floats (9 bytes in msgpack).
+    p = [[0.123456789 * (i + 1) + 0.1 * d for d in range(dim)] for i in range(n)]
+    r = [[[0.987654321 * (j - i) + 0.01 * d for d in range(dim)] for j in nbrs[i]] for i in range(n)]
+    pose = [0.5 + 0.001 * x for x in range(n * pose_dim)]
+
+    def on_sense(key: str, payload: bytes):
+        i = msg.sender_of(key, "sense/")
+        if i is None or not 0 <= i < n:
+            return None
+        return msg.encode("sense", i=i, k=state["k"], p=p[i], theta=0.25, r=r[i])
+
+    def on_ready(key: str, payload: bytes):
+        i = msg.sender_of(key, "ready/")
+        m = msgpack.unpackb(payload)
+        with cond:
+            if m["seq"] > seqs[i]:
+                seqs[i] = m["seq"]
+            if m["k"] == state["k"]:
+                state["ready"].add(i)
+                cond.notify_all()
+
+    def on_cmd(key: str, payload: bytes):
+        i = msg.sender_of(key, "cmd/")
+        m = msgpack.unpackb(payload)
+        with cond:
+            if m["k"] == state["k"]:
+                state["cmds"].add(i)
+                cond.notify_all()
+
+    def on_alive(key: str, alive: bool):
+        i = msg.sender_of(key, "alive/")
+        if i is None:
+            return
+        with cond:
+            (state["alive"].add if alive else state["alive"].discard)(i)
+            cond.notify_all()
+
+    def wait(box: str, deadline: float, expect: set | None = None) -> bool:
+        """Until ``box`` holds every expected agent that is still alive (as the world waits)."""
+        with cond:
+            while True:
+                need = (expect & state["alive"]) if expect is not None else set(range(n))
+                if need <= state[box]:
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                cond.wait(left)
+
+    def clock(k: int, phase: int, end: bool = False):
+        with cond:
+            s = list(seqs)
+        t.put("clock", msg.encode("clock", k=k, t=k * sc.dt, phase=phase, seqs=s, end=end))
+
+    handles = [t.queryable("sense/*", on_sense), t.subscribe("ready/*", on_ready), t.subscribe("cmd/*", on_cmd),
+               t.watch_liveliness("alive/*", on_alive, history=True), t.liveliness_token("alive/world")]
+    result = {"n": n, "ticks": 0, "wall_s": None, "startup_s": None, "timeouts": 0, "every": every,
+              "complete": False}
+    code = 0
+    try:
+        t0 = time.monotonic()
+        if not wait("alive", t0 + sc.emulator["start_timeout_s"]):
+            print(f"floor world: only {len(state['alive'])} of {n} agents alive", file=sys.stderr)
+            code = 3
+            return code
+        result["startup_s"] = time.monotonic() - t0
+        durations = []
+        stalled = 0
+        w0 = time.perf_counter()
+        for k in range(ticks):
+            a = time.perf_counter()
+            with cond:
+                state["k"] = k
+                state["ready"] = set()
+                state["cmds"] = set()
+                expect = set(state["alive"])
+            clock(k, 1)
+            ok = wait("ready", time.monotonic() + timeout, expect)
+            with cond:
+                got = set(state["ready"])
+            clock(k, 2)
+            ok = wait("cmds", time.monotonic() + timeout, got) and ok
+            if not ok:
+                result["timeouts"] += 1
+                stalled += 1
+                if stalled >= STALL_TICKS:
+                    result["stalled"] = True
+                    print(f"floor world: {stalled} ticks in a row timed out at tick {k}; giving up",
+                          file=sys.stderr)
+                    t.put("state", msg.encode("state", k=k, t=k * sc.dt, n=n, pose=pose))
+                    result["ticks"] = k + 1
+                    break
+            else:
+                stalled = 0
+            t.put("state", msg.encode("state", k=k, t=k * sc.dt, n=n, pose=pose))
+            durations.append(time.perf_counter() - a)
+            result["ticks"] = k + 1
+        result["wall_s"] = time.perf_counter() - w0
+        with cond:
+            result["alive_at_end"] = len(state["alive"])
+        result["complete"] = not result.get("stalled", False) and result["alive_at_end"] == n
+        durations.sort()
+        q = lambda f: durations[min(len(durations) - 1, int(f * len(durations)))] * 1e3  # noqa: E731
+        result.update(tick_ms_p50=q(0.5), tick_ms_p90=q(0.9), tick_ms_max=durations[-1] * 1e3)
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        try:
+            clock(state["k"], 0, end=True)
+        except Exception:
+            pass
+        Path(out).write_text(json.dumps(result) + "\n")
+        for h in reversed(handles):
+            h.close()
+        t.close()
+    return code
+
+
+# --------------------------------------------------------------------------- agents
+
+
+def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str, every: int,
+               shapes=None) -> int:
+    """One floor agent; ``shapes`` (from :func:`_shapes`) is inherited from the host when forked."""
+    import msgpack
+    from swarm import messages as msg
+    sc, nbrs_all, _ = shapes or _shapes(scenario, sets)
+    nbrs, dim = nbrs_all[i], sc.dim
+    timeout = sc.emulator["phase_timeout_s"]
+    t = _open(run, connect=[connect], open_timeout_s=sc.emulator["start_timeout_s"])
+    clocks: "queue.Queue[dict | None]" = queue.Queue()
+    cond = threading.Condition()
+    got = {j: 0 for j in nbrs}              # highest event seq received from j
+    world = threading.Event()
+    lost = threading.Event()
+
+    def on_clock(key, payload):
+        clocks.put(msgpack.unpackb(payload))
+
+    def on_event(key, payload):
+        j = msg.sender_of(key, "event/")
+        m = msgpack.unpackb(payload)
+        with cond:
+            if m["seq"] > got.get(j, 0):
+                got[j] = m["seq"]
+            cond.notify_all()
+
+    def on_world(key, alive):
+        if alive:
+            world.set()
+        elif world.is_set():
+            lost.set()
+            clocks.put(None)
+
+    handles = [t.subscribe("clock", on_clock)]
+    handles += [t.subscribe(f"event/{j}", on_event) for j in nbrs]
+    handles.append(t.watch_liveliness("alive/world", on_world, history=True))
+    handles.append(t.liveliness_token(f"alive/{i}"))
+    sense_q = msg.encode("sense_q", i=i, k=0, nbrs=nbrs)
+    seq = 0
+    zero = [0.0] * dim
+    code = 0
+    try:
+        if not world.wait(sc.emulator["start_timeout_s"]):
+            return 3
+        last_k = -1
+        while True:
+            m = clocks.get()
+            while m is not None:                 # only the newest clock matters (as the agent does)
+                try:
+                    m = clocks.get_nowait()
+                except queue.Empty:
+                    break
+            if m is None or m["end"]:
+                break
+            k = m["k"]
+            if m["phase"] == 1:
+                sense_q = msg.encode("sense_q", i=i, k=k, nbrs=nbrs)
+                for reply in t.get(f"sense/{i}", sense_q, timeout_s=timeout):
+                    msgpack.unpackb(reply)
+                fired = _fires(i, k, every)
+                if fired:
+                    seq += 1
+                    t.put(f"event/{i}", msg.encode("event", i=i, seq=seq, k=k))
+                t.put(f"ready/{i}", msg.encode("ready", i=i, k=k, triggered=fired, seq=seq))
+                last_k = k
+            elif m["phase"] == 2 and k == last_k:
+                seqs = m["seqs"]
+                deadline = time.monotonic() + timeout
+                with cond:
+                    while any(seqs[j] > got[j] for j in nbrs) and not lost.is_set():
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            break
+                        cond.wait(left)
+                t.put(f"cmd/{i}", msg.encode(
+                    "cmd", i=i, k=k, u=[0.01 * (d + 1) for d in range(dim)], cmd=[0.1, -0.2], tau1=False,
+                    tau2=False, qp=False, u_bar=[0.02 * (d + 1) for d in range(dim)], e=0.001, thr=0.002,
+                    lhs=-0.003, period_s=0.0, qps=k, qpf=0))
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        for h in reversed(handles):
+            h.close()
+        t.close()
+    return code
+
+
+def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: int) -> int:
+    """Fork one process per agent, as :func:`swarm.emulate.agent_host_main` does (zenoh not imported)."""
+    from swarm.emulate import _die_with_parent
+    import msgpack  # noqa: F401
+    import swarm.messages  # noqa: F401
+    import swarm.transport.zenoh_backend  # noqa: F401  (zenoh itself only after the fork)
+    shapes = _shapes(scenario, sets)     # loaded once, inherited by the children (as the emulator's host does)
+    sc = shapes[0]
+    children: dict[int, int] = {}
+    if os.environ.get("SWARM_FLOOR_GC_FREEZE") == "1":   # experiment knob: keep the heap shared after fork
+        import gc
+        gc.collect()
+        gc.freeze()
+
+    def stop(signum, frame):
+        for pid in children.values():
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    for i in range(sc.n):
+        pid = os.fork()
+        if pid == 0:
+            code = 1
+            try:
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                signal.signal(signal.SIGINT, signal.SIG_DFL)
+                _die_with_parent()
+                code = agent_main(scenario, sets, i=i, run=run, connect=connect, every=every, shapes=shapes)
+            except BaseException as exc:
+                print(f"floor agent {i}: {exc!r}", file=sys.stderr)
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
+        children[i] = pid
+        print(f"AGENT {i} {pid}", flush=True)
+    while children:
+        try:
+            pid, _ = os.wait()
+        except ChildProcessError:
+            break
+        except InterruptedError:
+            continue
+        for i, p in list(children.items()):
+            if p == pid:
+                del children[i]
+    return 0
+
+
+# --------------------------------------------------------------------------- PSS sampling
+
+
+def pss_kb(pid: int) -> int | None:
+    """``Pss:`` of ``/proc/<pid>/smaps_rollup`` in kB (None if the process is gone)."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as fh:
+            for line in fh:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def children_of(ppid: int) -> list[int]:
+    """PIDs whose parent is ``ppid`` (scan of /proc; zombies excluded)."""
+    out = []
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat") as fh:
+                rest = fh.read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if rest[0] != "Z" and int(rest[1]) == ppid:
+            out.append(int(name))
+    return out
+
+
+def pss_period_s(n: int) -> float:
+    """Sampling period: one sweep costs ≈ 0.5 ms of CPU per process, so sweep less often at large N."""
+    return max(0.25, 0.015 * n)
+
+
+class PssSampler(threading.Thread):
+    """Samples the summed PSS of ``pids()`` every ``period_s`` while all ``n`` are alive.
+
+    ``result()`` gives the sample with the largest sum (kB), the number of
+    samples and the mean cost of one sample (s).
+    """
+
+    def __init__(self, pids, n: int, period_s: float = 0.5):
+        super().__init__(daemon=True, name="pss-sampler")
+        self._pids, self.n, self.period_s = pids, n, period_s
+        self._halt = threading.Event()
+        self.samples: list[tuple[float, int, int]] = []   # (time, agents, pss kB)
+        self.costs: list[float] = []
+
+    def run(self) -> None:
+        while not self._halt.wait(self.period_s):
+            try:
+                pids = list(self._pids())
+            except Exception:
+                continue
+            if len(pids) < self.n:
+                continue
+            a = time.thread_time()
+            vals = [pss_kb(p) for p in pids]
+            self.costs.append(time.thread_time() - a)         # CPU time of this thread (kernel included)
+            vals = [v for v in vals if v is not None]
+            if len(vals) == self.n:
+                self.samples.append((time.monotonic(), len(vals), sum(vals)))
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join(timeout=5)
+
+    def result(self) -> dict:
+        if not self.samples:
+            return {"pss_samples": 0}
+        total = max(s[2] for s in self.samples)
+        return {"pss_samples": len(self.samples), "pss_total_mb": total / 1024,
+                "pss_per_agent_mb": total / 1024 / self.n,
+                "pss_sample_cpu_ms": 1e3 * sum(self.costs) / max(1, len(self.costs))}
+
+
+# --------------------------------------------------------------------------- launcher
+
+
+def _env_for(runtime: str | None, extra_env: dict[str, str] | None) -> dict[str, str]:
+    """The launcher's child environment (:func:`swarm.launcher.child_env`) for ``runtime``."""
+    from swarm.launcher import child_env
+    saved = os.environ.get("SWARM_ZENOH_RUNTIME")
+    try:
+        if runtime is not None:
+            os.environ["SWARM_ZENOH_RUNTIME"] = runtime
+        env = child_env()
+        if runtime == "default":
+            env.pop("ZENOH_RUNTIME", None)
+        env.update(extra_env or {})
+    finally:
+        if saved is None:
+            os.environ.pop("SWARM_ZENOH_RUNTIME", None)
+        else:
+            os.environ["SWARM_ZENOH_RUNTIME"] = saved
+    return env
+
+
+def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = EVERY_DEFAULT,
+              runtime: str | None = None, pss: bool = True, timeout_s: float | None = None,
+              extra_env: dict[str, str] | None = None) -> dict:
+    """Launch the floor world and agent host, supervise them by PID, return the result.
+
+    ``runtime``: ``"default"`` or ``"compact"`` (``SWARM_ZENOH_RUNTIME`` for
+    the children), None to inherit this process's setting; ``"compact-agents"``
+    (an experiment): compact for the agents only, default for the world.  Every process is
+    stopped on return, error or Ctrl-C; the result lists ``pids`` and
+    ``left_alive`` (must be empty).  ``extra_env``: more environment for both
+    processes (experiments: ``MALLOC_ARENA_MAX``, ``SWARM_FLOOR_DIRECT=1``,
+    ``SWARM_FLOOR_GC_FREEZE=1``).
+    """
+    from swarm.launcher import Supervisor, _exists
+    from swarm.transport.zenoh_backend import free_tcp_endpoint
+    sets = list(sets)
+    sc, _, _ = _shapes(scenario, sets)
+    if runtime == "compact-agents":        # experiment: the router (world) keeps the default runtime
+        env, host_env = _env_for("default", extra_env), _env_for("compact", extra_env)
+    else:
+        env = host_env = _env_for(runtime, extra_env)
+    endpoint = free_tcp_endpoint("127.0.0.1")
+    run = f"floor-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    common = [scenario, "--run", run, "--every", str(every)]
+    for s in sets:
+        common += ["--set", s]
+    tmp = tempfile.mkdtemp(prefix="swarm-floor-")
+    out = Path(tmp) / "floor.json"
+    py = [sys.executable, str(Path(__file__).resolve())]
+    sup = Supervisor()
+    sampler = None
+    timeout_s = timeout_s or (sc.emulator["start_timeout_s"] + (2 * STALL_TICKS + 2) * sc.emulator["phase_timeout_s"]
+                              + ticks * 1.0 + 20)
+    res: dict = {"runtime": runtime or env.get("SWARM_ZENOH_RUNTIME", "default"), "complete": False}
+    try:
+        world = sup.start("world", py + ["world"] + common + ["--listen", endpoint, "--ticks", str(ticks),
+                                                             "--out", str(out)], env)
+        time.sleep(0.05)
+        host = sup.start("agents", py + ["host"] + common + ["--connect", endpoint], host_env,
+                         stdout=subprocess.PIPE)
+
+        def read_pids():
+            for line in host.stdout:
+                parts = line.split()
+                if len(parts) == 3 and parts[0] == "AGENT":
+                    sup.agent_pids[int(parts[1])] = int(parts[2])
+        threading.Thread(target=read_pids, daemon=True).start()
+        if pss:
+            sampler = PssSampler(lambda: list(sup.agent_pids.values()), sc.n, pss_period_s(sc.n))
+            sampler.start()
+        deadline = time.monotonic() + timeout_s
+        while world.poll() is None:
+            if time.monotonic() > deadline:
+                res["error"] = f"floor did not finish within {timeout_s:.0f} s"
+                break
+            if host.poll() is not None and host.returncode != 0:
+                res["error"] = f"floor agent host exited with {host.returncode}"
+                break
+            time.sleep(0.05)
+        res["world_exit"] = world.poll()
+    finally:
+        if sampler is not None:
+            sampler.stop()
+        sup.stop_all()
+        res["pids"] = sup.all_pids()
+        res["left_alive"] = [p for p in sup.all_pids() if _exists(p)]
+    if out.exists():
+        res.update(json.loads(out.read_text()))
+        out.unlink()
+    try:
+        os.rmdir(tmp)
+    except OSError:
+        pass
+    if sampler is not None:
+        res.update(sampler.result())
+    if res.get("wall_s") and res.get("complete"):       # a stalled run has no rate
+        res["ticks_per_s"] = res["ticks"] / res["wall_s"]
+    return res
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench/floor.py", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name in ("world", "host", "run"):
+        p = sub.add_parser(name)
+        p.add_argument("scenario")
+        p.add_argument("--set", dest="sets", action="append", default=[])
+        p.add_argument("--every", type=int, default=EVERY_DEFAULT)
+        if name != "run":
+            p.add_argument("--run", required=True)
+        if name == "world":
+            p.add_argument("--listen", required=True)
+            p.add_argument("--ticks", type=int, required=True)
+            p.add_argument("--out", required=True)
+        if name == "host":
+            p.add_argument("--connect", required=True)
+        if name == "run":
+            p.add_argument("--ticks", type=int, default=300)
+            p.add_argument("--runtime", choices=["default", "compact", "compact-agents"], default=None)
+            p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                           help="extra environment for the floor processes (experiments)")
+    a = ap.parse_args(argv)
+    if a.cmd == "world":
+        return world_main(a.scenario, a.sets, run=a.run, listen=a.listen, ticks=a.ticks, out=a.out, every=a.every)
+    if a.cmd == "host":
+        return host_main(a.scenario, a.sets, run=a.run, connect=a.connect, every=a.every)
+    env = dict(e.split("=", 1) for e in a.env)
+    res = run_floor(a.scenario, a.sets, ticks=a.ticks, every=a.every, runtime=a.runtime, extra_env=env)
+    print(json.dumps(res, indent=2))
+    return 0 if res.get("complete") and not res["left_alive"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

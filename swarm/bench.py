@@ -1,0 +1,418 @@
+"""``swarm bench``: the emulator against its bare-Zenoh floor, on this machine, in one run.
+
+For each N (default 6, 50, 200) it measures
+
+1. lockstep ticks/s of the real emulator (:func:`swarm.launcher.run`,
+   ``wall_s / ticks`` of summary.json, counted from tick 0 after start-up);
+2. the bare-Zenoh floor (``bench/floor.py``): world and agent processes that
+   send exactly the messages of one lockstep round, wait where the emulator
+   waits and compute nothing, over the same transport and process layout; and
+   the ratio emulator / floor;
+3. steps/s of the single-process reference simulator on the same scenario;
+4. the time until all agents are alive (the world's ``startup_s``);
+5. the PSS (``/proc/<pid>/smaps_rollup``) of the agent processes, sampled
+   while the run is live: the largest summed sample, and per agent.
+
+Scenarios: N = 6 is ``paper-complete``; N = 200 is ``paper-sphere-200``; any
+other N is ``paper-sphere-200`` with ``n = N`` and the disk radius scaled to
+keep the mean degree (≈ 11): ``graph.radius = 20·sqrt(12.5/N)`` (10 m at N =
+50, 5 m at N = 200), enlarged until the graph is connected.
+
+Every process is owned by PID (the launcher's and the floor's supervisors) and
+is stopped on completion, error or Ctrl-C; the JSON lists any PID found alive
+afterwards (``left_alive``, always empty unless something is badly wrong).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+FLOOR_PATH = ROOT / "bench" / "floor.py"
+
+DEFAULT_SIZES = (6, 50, 200)
+DEFAULT_TICKS = {6: 300, 50: 100, 200: 40}
+QUICK_TICKS = 100
+RATIO_TARGET = 0.7
+RATIO_TARGET_SIZES = (6, 200)
+STARTUP_TARGET_S = 10.0
+STARTUP_TARGET_SIZES = (200,)
+PSS_TARGET_MB = 10.0
+#: extra floors of ``--compact-floor``: the compact ZENOH_RUNTIME of DESIGN.md everywhere, and for the
+#: agents only (the world, which is the router, keeps the default runtime)
+FLOOR_VARIANTS = {"floor_compact": "compact", "floor_compact_agents": "compact-agents"}
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def load_floor():
+    """Import ``bench/floor.py`` (it is a script next to the package, not part of it)."""
+    if "swarm_bench_floor" in sys.modules:
+        return sys.modules["swarm_bench_floor"]
+    if not FLOOR_PATH.exists():
+        raise FileNotFoundError(f"{FLOOR_PATH} not found: swarm bench needs the source tree (bench/floor.py)")
+    spec = importlib.util.spec_from_file_location("swarm_bench_floor", FLOOR_PATH)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["swarm_bench_floor"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def scenario_for(n: int) -> tuple[str, list[str]]:
+    """(scenario, --set overrides) benchmarked at size ``n``."""
+    if n == 6:
+        return "paper-complete", []
+    if n == 200:
+        return "paper-sphere-200", []
+    if n < 2:
+        raise ValueError(f"size {n}: need at least 2 agents")
+    from swarm.emulate import load_scenario
+    from swarm.scenario import ScenarioError
+    radius = min(20.0, round(20.0 * math.sqrt(12.5 / n), 2))
+    for _ in range(30):
+        sets = [f"n={n}", f"graph.radius={radius}"]
+        try:
+            load_scenario("paper-sphere-200", sets)
+            return "paper-sphere-200", sets
+        except ScenarioError:
+            radius = round(min(20.0, radius * 1.1), 2)
+    raise ValueError(f"size {n}: no connected disk graph on the sphere")
+
+
+def ticks_for(n: int, override: int | None, quick: bool) -> int:
+    if override is not None:
+        return override
+    if quick:
+        return QUICK_TICKS
+    return DEFAULT_TICKS.get(n, max(30, min(300, 6000 // n)))
+
+
+def _runtime() -> str:
+    return os.environ.get("SWARM_ZENOH_RUNTIME", "default")
+
+
+class _AgentFinder:
+    """The agent PIDs of a launcher run: children of our ``_agent-host`` child (cached once complete)."""
+
+    def __init__(self, floor, n: int):
+        self.floor, self.n = floor, n
+        self.host: int | None = None
+        self.pids: list[int] = []
+        self.seen: set[int] = set()
+
+    def __call__(self) -> list[int]:
+        if len(self.pids) == self.n:
+            return self.pids
+        if self.host is None:
+            for pid in self.floor.children_of(os.getpid()):
+                try:
+                    cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+                except OSError:
+                    continue
+                if b"_agent-host" in cmd:
+                    self.host = pid
+                    self.seen.add(pid)
+                    break
+            if self.host is None:
+                return []
+        self.pids = sorted(self.floor.children_of(self.host))
+        self.seen.update(self.pids)
+        return self.pids
+
+
+def source_info() -> dict:
+    """Commit and uncommitted files of the tree measured (the code is edited concurrently)."""
+    import subprocess
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, timeout=10).stdout.split("\n")
+        return {"commit": head or None, "modified": sorted(x[3:] for x in dirty if x.strip())}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "modified": []}
+
+
+def _exists(pid: int) -> bool:
+    from swarm.launcher import _exists as ex
+    return ex(pid)
+
+
+# --------------------------------------------------------------------------- one size
+
+
+def measure_reference(scenario: str, sets: list[str], ticks: int) -> dict:
+    from swarm import reference
+    from swarm.emulate import load_scenario
+    sc = load_scenario(scenario, sets + [f"ticks={ticks}"])
+    s = reference.simulate(sc, None, ticks=ticks)
+    s.pop("_arrays", None)
+    return {"ticks": s["ticks"], "wall_s": s["wall_s"], "steps_per_s": s["ticks"] / s["wall_s"],
+            "tau1": s["tau1"], "trigger_fraction": s["tau1"] / max(1, s["ticks"])}
+
+
+def measure_emulator(scenario: str, sets: list[str], ticks: int, n: int) -> dict:
+    from swarm.launcher import run
+    floor = load_floor()
+    finder = _AgentFinder(floor, n)
+    sampler = floor.PssSampler(finder, n, floor.pss_period_s(n))
+    tmp = tempfile.mkdtemp(prefix="swarm-bench-")
+    res: dict[str, Any] = {"runtime": _runtime()}
+    sampler.start()
+    try:
+        code, out, s = run(scenario, sets=sets + [f"ticks={ticks}"], out=tmp, no_recording=True, quiet=True)
+    finally:
+        sampler.stop()
+    res["exit_code"] = code
+    launch = {}
+    try:
+        launch = json.loads((Path(tmp) / "launch.json").read_text())
+    except (OSError, ValueError):
+        pass
+    pids = set(launch.get("pids", [])) | finder.seen
+    res["left_alive"] = sorted(p for p in pids if _exists(p))
+    if s is not None:
+        res.update(ticks=s["ticks"], wall_s=s["wall_s"], complete=s["complete"], startup_s=s.get("startup_s"),
+                   tau1=s["tau1"], trigger_fraction=s["tau1"] / max(1, s["ticks"]),
+                   timeouts=sum((s.get("agents") or {}).get("timeouts", []) or [0]))
+        if s["wall_s"] and s["ticks"]:
+            res["ticks_per_s"] = s["ticks"] / s["wall_s"]
+    res.update(sampler.result())
+    for name in ("summary.json", "launch.json", "trajectory.npz", "recording.rrd"):
+        try:
+            (Path(tmp) / name).unlink()
+        except OSError:
+            pass
+    try:
+        os.rmdir(tmp)
+    except OSError:
+        pass
+    return res
+
+
+def _best(runs: list[dict], key: str) -> dict:
+    """The run with the highest ``key`` (best-of on a machine shared with other work), with every value."""
+    ok = [r for r in runs if r.get(key)]
+    best = dict(max(ok, key=lambda r: r[key]) if ok else runs[-1])
+    best["repeats"] = [r.get(key) for r in runs]
+    return best
+
+
+def measure_size(n: int, ticks: int, *, every: int, compact_floor: bool, repeat: int = 1, log=print) -> dict:
+    """All figures at size ``n``; with ``repeat`` > 1 the emulator and the floor alternate and the
+    best run of each is kept (every run's rate is listed under ``repeats``)."""
+    floor = load_floor()
+    scenario, sets = scenario_for(n)
+    tsets = sets + [f"ticks={ticks}"]
+    r: dict[str, Any] = {"n": n, "scenario": scenario, "sets": sets, "ticks": ticks, "repeat": repeat,
+                         "loadavg_before": os.getloadavg()}
+    refs, emus, floors = [], [], []
+    variants = {k: [] for k in FLOOR_VARIANTS} if compact_floor and _runtime() != "compact" else {}
+    for rep in range(repeat):
+        tag = f"[N={n}{f' {rep + 1}/{repeat}' if repeat > 1 else ''}]"
+        log(f"{tag} reference simulator, {ticks} ticks …")
+        refs.append(measure_reference(scenario, sets, ticks))
+        log(f"{tag} emulator (lockstep, {ticks} ticks) …")
+        emus.append(measure_emulator(scenario, sets, ticks, n))
+        if emus[-1].get("exit_code") == 130:
+            r.update(reference=_best(refs, "steps_per_s"), emulator=_best(emus, "ticks_per_s"), floor={})
+            raise _Interrupted(r)
+        log(f"{tag} bare-Zenoh floor ({ticks} ticks, runtime {_runtime()}) …")
+        floors.append(floor.run_floor(scenario, tsets, ticks=ticks, every=every, runtime=None))
+        for key, runs in variants.items():
+            log(f"{tag} bare-Zenoh floor, runtime {FLOOR_VARIANTS[key]} …")
+            runs.append(floor.run_floor(scenario, tsets, ticks=ticks, every=every, runtime=FLOOR_VARIANTS[key]))
+    r["reference"] = _best(refs, "steps_per_s")
+    r["emulator"] = _best(emus, "ticks_per_s")
+    pss = [e["pss_per_agent_mb"] for e in emus if e.get("pss_per_agent_mb")]
+    ups = [e["startup_s"] for e in emus if e.get("startup_s")]
+    r["emulator"]["pss_per_agent_mb_max"] = max(pss) if pss else None
+    r["emulator"]["startup_s_max"] = max(ups) if ups else None
+    r["emulator"]["left_alive"] = sorted({p for e in emus for p in e.get("left_alive", [])})
+    r["floor"] = _best(floors, "ticks_per_s")
+    r["floor"]["left_alive"] = sorted({p for f in floors for p in f.get("left_alive", [])})
+    for key, runs in variants.items():
+        r[key] = _best(runs, "ticks_per_s")
+        r[key]["left_alive"] = sorted({p for f in runs for p in f.get("left_alive", [])})
+        r[key]["stalled_runs"] = sum(1 for f in runs if f.get("stalled") or not f.get("complete"))
+    e, f = r["emulator"].get("ticks_per_s"), r["floor"].get("ticks_per_s")
+    r["ratio"] = e / f if e and f else None
+    r["loadavg_after"] = os.getloadavg()
+    return r
+
+
+class _Interrupted(KeyboardInterrupt):
+    def __init__(self, partial: dict):
+        super().__init__("interrupted")
+        self.partial = partial
+
+
+# --------------------------------------------------------------------------- figures and table
+
+
+def figures(results: dict[str, dict]) -> list[dict]:
+    rows = []
+
+    def add(fig, n, value, unit, target=None, met=None):
+        rows.append({"figure": fig, "n": n, "value": value, "unit": unit, "target": target, "met": met})
+
+    for key, r in results.items():
+        n = r["n"]
+        e, f, ref = r["emulator"], r["floor"], r["reference"]
+        add("emulator_ticks_per_s", n, e.get("ticks_per_s"), "ticks/s")
+        add("floor_ticks_per_s", n, f.get("ticks_per_s"), "ticks/s")
+        for key in FLOOR_VARIANTS:
+            if key in r:
+                add(f"{key}_ticks_per_s", n, r[key].get("ticks_per_s"), "ticks/s")
+        ratio = r.get("ratio")
+        if n in RATIO_TARGET_SIZES:
+            add("ratio_emulator_floor", n, ratio, "", f">= {RATIO_TARGET}", ratio is not None and ratio >= RATIO_TARGET)
+        else:
+            add("ratio_emulator_floor", n, ratio, "")
+        add("reference_steps_per_s", n, ref.get("steps_per_s"), "steps/s")
+        st = e.get("startup_s_max", e.get("startup_s"))        # worst of the repeats
+        if n in STARTUP_TARGET_SIZES:
+            add("startup_s", n, st, "s", f"<= {STARTUP_TARGET_S:g}", st is not None and st <= STARTUP_TARGET_S)
+        else:
+            add("startup_s", n, st, "s")
+        per = e.get("pss_per_agent_mb_max", e.get("pss_per_agent_mb"))  # worst of the repeats
+        add("pss_total_mb", n, per * n if per is not None else None, "MB")
+        add("pss_per_agent_mb", n, per, "MB", f"<= {PSS_TARGET_MB:g}", per is not None and per <= PSS_TARGET_MB)
+        add("floor_pss_per_agent_mb", n, f.get("pss_per_agent_mb"), "MB")
+    return rows
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
+    return str(v)
+
+
+def table(rows: list[dict]) -> str:
+    head = ("figure", "N", "value", "unit", "target", "met?")
+    body = [(r["figure"], str(r["n"]), _fmt(r["value"]), r["unit"], r["target"] or "—",
+             "—" if r["met"] is None else ("yes" if r["met"] else "NO")) for r in rows]
+    w = [max(len(x[i]) for x in [head] + body) for i in range(len(head))]
+    line = lambda x: "  ".join(c.ljust(w[i]) if i in (0, 3, 4) else c.rjust(w[i]) for i, c in enumerate(x))  # noqa: E731
+    return "\n".join([line(head), line(tuple("-" * k for k in w))] + [line(b) for b in body])
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def bench(sizes: list[int], *, ticks: int | None = None, quick: bool = False, every: int = 5,
+          compact_floor: bool = False, repeat: int = 1, out: str | Path | None = None, log=None) -> dict:
+    """Run the benchmark; returns the JSON document (also written to ``out``)."""
+    log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+    from importlib import metadata
+    try:  # never import zenoh here: this process forks (Popen) the emulator's processes
+        zver = metadata.version("eclipse-zenoh")
+    except metadata.PackageNotFoundError:  # pragma: no cover
+        zver = None
+    doc: dict[str, Any] = {
+        "version": 1, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "quick": quick,
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+                    "eclipse_zenoh": zver, "zenoh_runtime": _runtime(), "loadavg_start": os.getloadavg()},
+        "source": source_info(), "floor_event_every": every, "repeat": repeat, "sizes": sizes, "results": {}, "figures": [], "complete": False,
+    }
+    t0 = time.monotonic()
+    try:
+        for n in sizes:
+            doc["results"][str(n)] = measure_size(n, ticks_for(n, ticks, quick), every=every,
+                                                  compact_floor=compact_floor, repeat=repeat, log=log)
+            doc["figures"] = figures(doc["results"])
+        doc["complete"] = True
+    except _Interrupted as exc:
+        doc["results"][str(exc.partial["n"])] = exc.partial
+        doc["interrupted"] = True
+    except KeyboardInterrupt:
+        doc["interrupted"] = True
+    finally:
+        doc["figures"] = figures(doc["results"])
+        doc["wall_s"] = time.monotonic() - t0
+        doc["machine"]["loadavg_end"] = os.getloadavg()
+        left = []
+        for r in doc["results"].values():
+            for part in ("emulator", "floor", *FLOOR_VARIANTS):
+                left += (r.get(part) or {}).get("left_alive", [])
+        doc["left_alive"] = left
+        if out is not None:
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            Path(out).write_text(json.dumps(doc, indent=2) + "\n")
+    return doc
+
+
+def cmd_bench(args) -> int:
+    if args.quick:
+        sizes = [6]
+    else:
+        try:
+            sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
+        except ValueError:
+            print(f"error: --sizes {args.sizes!r}: expected e.g. 6,50,200", file=sys.stderr)
+            return 2
+    if not sizes or any(n < 2 for n in sizes):
+        print("error: --sizes needs agent counts >= 2", file=sys.stderr)
+        return 2
+    if args.ticks is not None and args.ticks < 2:
+        print("error: --ticks must be >= 2", file=sys.stderr)
+        return 2
+    out = args.out or str(Path("runs") / "bench" / f"bench-{time.strftime('%Y%m%d-%H%M%S')}.json")
+    if args.repeat < 1:
+        print("error: --repeat must be >= 1", file=sys.stderr)
+        return 2
+    doc = bench(sizes, ticks=args.ticks, quick=args.quick, every=args.every,
+                compact_floor=args.compact_floor and not args.quick, repeat=args.repeat, out=out)
+    print(table(doc["figures"]))
+    m = doc["machine"]
+    print(f"\n{m['cpus']} CPUs, zenoh {m['eclipse_zenoh']}, runtime {m['zenoh_runtime']}, load average "
+          f"{m['loadavg_start'][0]:.1f} → {m['loadavg_end'][0]:.1f}; {doc['wall_s']:.0f} s; written to {out}")
+    if m["loadavg_start"][0] > (m["cpus"] or 1) or m["loadavg_end"][0] > (m["cpus"] or 1):
+        print("warning: the machine was busy (load average above the CPU count): rates are pessimistic",
+              file=sys.stderr)
+    if doc.get("interrupted"):
+        return 130
+    if doc["left_alive"]:
+        print(f"error: processes left alive: {doc['left_alive']}", file=sys.stderr)
+        return 1
+    failed = [r["n"] for r in doc["results"].values()
+              if not r["emulator"].get("ticks_per_s") or not r["floor"].get("ticks_per_s")]
+    if failed:
+        print(f"error: measurement failed at N = {failed} (see the JSON)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="benchmark the emulator against its bare-Zenoh floor (issue 3 item 8)",
+                              description="Benchmark the lockstep emulator against its bare-Zenoh floor, the "
+                                          "reference simulator, start-up time and agent PSS, on this machine.")
+    p.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)),
+                   help="agent counts, comma-separated (default 6,50,200)")
+    p.add_argument("--ticks", type=int, default=None,
+                   help="ticks per run at every size (default: "
+                        + ", ".join(f"{t} at N = {n}" for n, t in DEFAULT_TICKS.items())
+                        + f"; --quick {QUICK_TICKS})")
+    p.add_argument("--out", default=None, metavar="FILE.json",
+                   help="where to write the JSON (default runs/bench/bench-<time>.json)")
+    p.add_argument("--quick", action="store_true", help=f"N = 6 only, {QUICK_TICKS} ticks (< 60 s)")
+    p.add_argument("--every", type=int, default=5,
+                   help="the floor's agents put an event every EVERY-th tick (default 5)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="run emulator and floor R times, alternating, and keep the best of each (default 1)")
+    p.add_argument("--compact-floor", action="store_true",
+                   help="also measure the floor with the compact ZENOH_RUNTIME of DESIGN.md (everywhere, and "
+                        "for the agents only)")
+    p.set_defaults(func=cmd_bench)

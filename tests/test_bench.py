@@ -1,0 +1,117 @@
+"""``swarm bench --quick``: every figure present with sane values, no process left behind.
+
+No timing assertions: the numbers depend on the machine and its load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+FIGURES = ("emulator_ticks_per_s", "floor_ticks_per_s", "ratio_emulator_floor", "reference_steps_per_s",
+           "startup_s", "pss_total_mb", "pss_per_agent_mb", "floor_pss_per_agent_mb")
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every live, non-zombie descendant of ``pid`` (scan of /proc)."""
+    parent: dict[int, int] = {}
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            rest = Path(f"/proc/{name}/stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if rest[0] != "Z":
+            parent[int(name)] = int(rest[1])
+    out, frontier = [], [pid]
+    while frontier:
+        p = frontier.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        frontier += kids
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.multiprocess
+def test_bench_quick(tmp_path):
+    out = tmp_path / "bench.json"
+    before = set(_descendants(os.getpid()))
+    p = subprocess.run([sys.executable, "-m", "swarm.cli", "bench", "--quick", "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "ratio_emulator_floor" in p.stdout            # the table is printed
+    doc = json.loads(out.read_text())
+    assert doc["complete"] and doc["quick"] and doc["sizes"] == [6]
+    assert doc["left_alive"] == []
+
+    rows = {(r["figure"], r["n"]): r for r in doc["figures"]}
+    for fig in FIGURES:
+        assert (fig, 6) in rows, f"figure {fig} missing"
+        v = rows[(fig, 6)]["value"]
+        assert isinstance(v, (int, float)) and v > 0, (fig, v)
+    assert 0 < rows[("ratio_emulator_floor", 6)]["value"] < 5
+    assert rows[("ratio_emulator_floor", 6)]["target"] and rows[("pss_per_agent_mb", 6)]["target"]
+    assert isinstance(rows[("ratio_emulator_floor", 6)]["met"], bool)
+    assert 1 < rows[("pss_per_agent_mb", 6)]["value"] < 500            # MB, one Python + Zenoh process
+    assert rows[("startup_s", 6)]["value"] < 60
+
+    r = doc["results"]["6"]
+    assert r["scenario"] == "paper-complete"
+    emu, floor = r["emulator"], r["floor"]
+    assert emu["exit_code"] == 0 and emu["complete"] and emu["ticks"] == r["ticks"]
+    assert floor["complete"] and floor["ticks"] == r["ticks"] and floor["timeouts"] == 0
+    assert emu["pss_samples"] >= 1 and floor["pss_samples"] >= 1
+    assert r["reference"]["ticks"] == r["ticks"]
+    assert emu["left_alive"] == [] and floor["left_alive"] == []
+
+    # Every PID the bench started (launcher's and floor's) is gone, and nothing new hangs below us.
+    for pid in floor["pids"]:
+        assert not _alive(pid), f"floor process {pid} still alive"
+    assert set(_descendants(os.getpid())) <= before
+
+
+def test_bench_registers_and_scenarios():
+    import argparse
+
+    from swarm import bench
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="command")
+    bench.register(sub)
+    args = ap.parse_args(["bench", "--quick", "--out", "x.json"])
+    assert args.func is bench.cmd_bench and args.quick and args.out == "x.json"
+    args = ap.parse_args(["bench", "--sizes", "6,50", "--ticks", "20"])
+    assert args.sizes == "6,50" and args.ticks == 20
+    assert bench.scenario_for(6) == ("paper-complete", [])
+    assert bench.scenario_for(200) == ("paper-sphere-200", [])
+    name, sets = bench.scenario_for(50)
+    assert name == "paper-sphere-200" and "n=50" in sets and "graph.radius=10.0" in sets
+    assert bench.ticks_for(200, None, False) == 40 and bench.ticks_for(6, None, True) == bench.QUICK_TICKS
+    assert bench.ticks_for(50, 7, False) == 7
+
+
+def test_figures_table_marks_targets():
+    from swarm import bench
+    res = {"6": {"n": 6, "ratio": 0.5, "emulator": {"ticks_per_s": 50.0, "startup_s": 0.5, "pss_per_agent_mb": 9.0},
+                 "floor": {"ticks_per_s": 100.0, "pss_per_agent_mb": 8.0}, "reference": {"steps_per_s": 900.0}}}
+    rows = {r["figure"]: r for r in bench.figures(res)}
+    assert rows["ratio_emulator_floor"]["met"] is False
+    assert rows["pss_per_agent_mb"]["met"] is True
+    assert rows["startup_s"]["met"] is None          # the startup target is set for N = 200 only
+    text = bench.table(bench.figures(res))
+    assert "ratio_emulator_floor" in text and "NO" in text and "yes" in text
