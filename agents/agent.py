@@ -136,6 +136,8 @@ class Agent:
         while time.monotonic() < deadline and not self._world_lost.is_set():
             for reply in self.t.get(f"sense/{self.i}", q, timeout_s=max(0.05, deadline - time.monotonic())):
                 m = self.dec.decode("sense", reply, f"sense/{self.i}", sender=self.i)
+                if m is not None and m["k"] > k:
+                    return None           # this clock is stale (we were frozen): skip the tick
                 if m is None or m["k"] != k:
                     continue
                 p = msg.floats(m["p"], self.sc.dim)
@@ -203,8 +205,12 @@ class Agent:
         """Sense, test the trigger, publish event and ready.  Returns False if sensing failed."""
         self.on_tick(k)
         if self._first_seq_sync:
-            # A restarted agent continues its predecessor's seq numbering.
+            # A restarted agent continues its predecessor's seq numbering, and waits
+            # for no event older than its first tick (it takes fresh memories).
             self.seq = max(self.seq, int(seqs[self.i]) if self.i < len(seqs) else 0)
+            for j in self.nbrs:
+                if j < len(seqs) and isinstance(seqs[j], int):
+                    self._announced[j] = max(self._announced[j], seqs[j])
             self._first_seq_sync = False
         self._note_announced(seqs, k - 1)
         sensed = self._sense(k)

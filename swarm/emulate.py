@@ -76,8 +76,12 @@ def world_main(scenario: str, sets: list[str], *, run: str, out: str, connect: l
     if not no_recording:
         logger = _live_logger(sc, run, out, mode, viewer, web)
     hooks = faults_runtime.world_hooks(sc, plan)
+    before_tick = frozen = None
+    if plan.process:
+        from swarm.injector import world_process_hook
+        before_tick, frozen = world_process_hook(plan, t)
     world = World(sc, t, out, mode=mode, logger=logger, sense_filter=hooks.sense_filter,
-                  extra_summary=hooks.summary)
+                  extra_summary=hooks.summary, before_tick=before_tick, frozen=frozen)
     complete = False
     code = EXIT_OK
     try:
@@ -237,8 +241,8 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
             if p == pid:
                 del children[i]
                 code = os.waitstatus_to_exitcode(status)
-                if code not in (0, EXIT_INT, -signal.SIGTERM):
-                    worst = max(worst, abs(code))
+                if code > 0 and code != EXIT_INT:      # a signal (kill fault, stop) is not a failure
+                    worst = max(worst, code)
     return worst
 
 

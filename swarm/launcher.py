@@ -131,15 +131,35 @@ def default_run_name(scenario_name: str) -> str:
     return f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
 
+def _start_injector(plan, sup: Supervisor, run_name: str, endpoint: str, agent_argv: list[str], env):
+    """A Zenoh client in the launcher answering the world's ``faults/tick`` queries."""
+    from swarm.emulate import open_transport
+    from swarm.injector import ProcessInjector
+    deadline = time.monotonic() + 30
+    while True:   # the world's router may take a moment to listen
+        try:
+            t = open_transport(run_name, connect=[endpoint], open_timeout_s=5.0)
+            break
+        except ConnectionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+    count = [0]
+
+    def spawn(i: int) -> subprocess.Popen:
+        count[0] += 1
+        return sup.start(f"agent-{i}-restart-{count[0]}", agent_argv + ["--id", str(i)], env)
+    return ProcessInjector(plan, t, sup.agent_pids, spawn), t
+
+
 def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "lockstep",
         out: str | None = None, seed: int | None = None, connect: str | None = None, run_name: str | None = None,
         viewer: bool = False, web: bool = False, fault_specs: list[str] = (), faults_file: str | None = None,
         no_recording: bool = False, quiet: bool = False) -> tuple[int, Path, dict | None]:
     """Launch a whole emulated run; returns (exit code, run directory, summary or None)."""
     sc = load_scenario(scenario, list(sets), seed)
-    if faults_file or fault_specs:
-        from swarm.faults_runtime import load_plan
-        load_plan(sc, faults_file, fault_specs)  # fail fast on a bad plan, before any process starts
+    from swarm.faults_runtime import load_plan
+    plan = load_plan(sc, faults_file, fault_specs)  # fail fast on a bad plan, before any process starts
     run_name = run_name or default_run_name(scenario)
     out_dir = Path(out) if out else Path("runs") / run_name
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -181,6 +201,7 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
     if main_thread:          # signal handlers can only be set from the main thread
         signal.signal(signal.SIGINT, on_int)
         signal.signal(signal.SIGTERM, on_int)
+    injector = inj_transport = None
     try:
         world = sup.start("world", world_argv, env)
         time.sleep(0.05)
@@ -193,22 +214,32 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
                     sup.agent_pids[int(parts[1])] = int(parts[2])
         reader = threading.Thread(target=read_pids, daemon=True)
         reader.start()
+        if plan.process:
+            injector, inj_transport = _start_injector(plan, sup, run_name, endpoint, py + ["agent"] + common
+                                                      + ["--connect", endpoint], env)
         while world.poll() is None:
             if interrupted.is_set():
                 code = EXIT_INT
                 if not quiet:
                     print("swarm run: interrupted; stopping the world (it saves the partial run)", file=sys.stderr)
                 break
-            if host.poll() is not None and host.returncode != 0:
-                # The agents are gone; the world will time them out, but there is no point.
-                if not quiet:
-                    print(f"swarm run: the agent host exited with {host.returncode}; stopping", file=sys.stderr)
-                code = 1
-                break
+            if host.poll() is not None and host.returncode != 0 and not plan.process:
+                # The agents failed; the world would only time them out.
+                try:
+                    world.wait(timeout=2.0)
+                except subprocess.TimeoutExpired:
+                    if not quiet:
+                        print(f"swarm run: the agent host exited with {host.returncode}; stopping", file=sys.stderr)
+                    code = 1
+                    break
             time.sleep(0.05)
         if world.poll() is not None and code == EXIT_OK:
             code = world.returncode
     finally:
+        if injector is not None:
+            meta["process_faults"] = injector.log
+            injector.close()
+            inj_transport.close()
         sup.stop_all()
         if main_thread:
             signal.signal(signal.SIGINT, old_int)

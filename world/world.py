@@ -41,7 +41,8 @@ class World:
 
     def __init__(self, sc, transport, out_dir: str | Path, *, mode: str = "lockstep",
                  sense_filter: Callable | None = None, on_tick: Callable[[int], None] | None = None,
-                 logger=None, extra_summary: Callable[[], dict] | None = None):
+                 logger=None, extra_summary: Callable[[], dict] | None = None,
+                 before_tick: Callable | None = None, frozen: Callable[[int], set] | None = None):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode = {mode!r}: must be lockstep or realtime")
         self.sc = sc
@@ -55,11 +56,15 @@ class World:
         self.on_tick = on_tick or (lambda k: None)
         self.logger = logger
         self.extra_summary = extra_summary
+        self.before_tick = before_tick
+        self.frozen = frozen
         self.dec = msg.Decoder("world")
         n = sc.n
         self._lock = threading.Condition()
         self.alive = np.zeros(n, dtype=bool)
         self.ever_alive = np.zeros(n, dtype=bool)
+        self.incarnations = np.zeros(n, dtype=np.int64)   # how often each token appeared
+        self._finishing = False
         self.seqs = [0] * n
         self.k = 0
         self._phase = 0
@@ -134,6 +139,13 @@ class World:
                 self._cmds[i] = m
                 self._lock.notify_all()
 
+    def _note_state(self, k: int, i: int, state: str, only_after: str | None = None) -> None:
+        with self._lock:
+            last = [s for s in self.state_log if s["agent"] == i]
+            prev = last[-1]["state"] if last else None
+            if prev != state and (only_after is None or prev == only_after):
+                self.state_log.append({"tick": k, "agent": i, "state": state})
+
     def _on_stats(self, key: str, payload: bytes) -> None:
         i = msg.sender_of(key, "stats/")
         m = self.dec.decode("stats", payload, key, sender=i)
@@ -153,9 +165,11 @@ class World:
             if alive:
                 state = "restarted" if self.ever_alive[i] and not was else "alive"
                 self.ever_alive[i] = True
+                if not was:
+                    self.incarnations[i] += 1
             else:
                 state = "dead"
-            if was != alive:
+            if was != alive and not self._finishing:
                 self.state_log.append({"tick": self.k, "agent": i, "state": state})
                 log.info("agent %d is %s at tick %d", i, state, self.k)
             self._lock.notify_all()
@@ -268,8 +282,18 @@ class World:
         for k in range(K):
             self._snapshot(k)
             self.on_tick(k)
+            if self.before_tick is not None:
+                self.before_tick(k, self)          # process faults of this tick (kill, freeze, restart)
             with self._lock:
                 expect = self.alive.copy()
+            if self.frozen is not None:
+                fz = self.frozen(k)
+                for i in range(self.sc.n):
+                    if i in fz:
+                        expect[i] = False          # the plan holds it frozen: do not wait for it
+                        self._note_state(k, i, "frozen")
+                    elif self.alive[i]:
+                        self._note_state(k, i, "alive", only_after="frozen")
             self._clock(k, 1)
             if one_phase:
                 # Readies carry the event seqs the next clock announces: wait for them too
@@ -328,6 +352,8 @@ class World:
 
     def finish(self, complete: bool) -> dict:
         """Tell agents the run is over, write the results (also after a failure)."""
+        self._finishing = True
+        self.rec.extra["alive_before_end"] = self.alive.tolist()
         try:
             self._clock(self.k, 0, end=True)
         except Exception as exc:

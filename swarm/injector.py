@@ -1,0 +1,147 @@
+"""Process faults: kill (SIGKILL), freeze (SIGSTOP … SIGCONT) and restart agents at ticks.
+
+The launcher owns the agent PIDs, so it executes process faults; the world
+owns the clock, so it asks for them: before opening tick k, if the plan has
+process actions at k, the world queries ``faults/tick`` and waits for the
+reply, which the :class:`ProcessInjector` sends once the actions are done.
+That pins every process fault to a tick, so a faulty lockstep run replays.
+The controller never sees any of it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import time
+from typing import Callable
+
+import msgpack
+
+from swarm import faults as fl
+
+log = logging.getLogger("swarm.injector")
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] in ("Z", "X")
+    except OSError:
+        return True
+
+
+class ProcessInjector:
+    """Answers the world's ``faults/tick`` queries by acting on agent PIDs.
+
+    ``pids``: agent id → PID (kept up to date by the launcher);
+    ``spawn(i) -> Popen``: start a fresh agent process for id i (restart).
+    """
+
+    def __init__(self, plan: fl.FaultPlan, transport, pids: dict[int, int], spawn: Callable[[int], subprocess.Popen]):
+        self.plan = plan
+        self.t = transport
+        self.pids = pids
+        self.spawn = spawn
+        self.spawned: list[subprocess.Popen] = []
+        self.log: list[dict] = []
+        self._handle = transport.queryable("faults/tick", self._on_query)
+
+    def _on_query(self, key: str, payload: bytes) -> bytes | None:
+        try:
+            k = msgpack.unpackb(payload)["k"]
+        except Exception:
+            return None
+        done = self.act(int(k))
+        return msgpack.packb({"k": k, "done": done})
+
+    def act(self, k: int) -> list[dict]:
+        """Execute the plan's process actions (and freeze ends) at tick k."""
+        done = []
+        for f in fl.process_resumes_at(self.plan, k):
+            done.append(self._signal(f.agent, signal.SIGCONT, "resumed", k))
+        for f in fl.process_actions_at(self.plan, k):
+            if f.kind == "kill":
+                done.append(self._kill(f.agent, k, "killed"))
+            elif f.kind == "freeze":
+                done.append(self._signal(f.agent, signal.SIGSTOP, "frozen", k))
+            elif f.kind == "restart":
+                self._kill(f.agent, k, "killed for restart")
+                p = self.spawn(f.agent)
+                self.spawned.append(p)
+                self.pids[f.agent] = p.pid
+                done.append({"tick": k, "agent": f.agent, "action": "restarted", "pid": p.pid})
+        self.log.extend(done)
+        for d in done:
+            log.info("tick %d: agent %d %s", k, d["agent"], d["action"])
+        return done
+
+    def _signal(self, i: int, sig: int, what: str, k: int) -> dict:
+        pid = self.pids.get(i)
+        if pid is not None:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        return {"tick": k, "agent": i, "action": what, "pid": pid}
+
+    def _kill(self, i: int, k: int, what: str) -> dict:
+        pid = self.pids.get(i)
+        if pid is not None:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            deadline = time.monotonic() + 5.0
+            while not _gone(pid) and time.monotonic() < deadline:
+                time.sleep(0.005)
+        return {"tick": k, "agent": i, "action": what, "pid": pid}
+
+    def close(self) -> None:
+        try:
+            self._handle.close()
+        except Exception:
+            pass
+
+
+def world_process_hook(plan: fl.FaultPlan, transport, timeout_s: float = 30.0):
+    """For the world: ``before_tick(k, world)`` that asks the injector to act at
+    tick k and waits until the world has seen the consequences (a killed agent's
+    token gone, a restarted one's back), and ``frozen(k) -> set`` of agents the
+    plan holds frozen at k (the world does not wait for them)."""
+    ticks = {f.at_tick for f in plan.process} | {f.until_tick for f in plan.process
+                                                 if f.kind == "freeze" and f.until_tick is not None}
+
+    def before_tick(k: int, world) -> None:
+        if k not in ticks:
+            return
+        with world._lock:
+            before = world.incarnations.copy()
+        replies = transport.get("faults/tick", msgpack.packb({"k": k}), timeout_s=timeout_s)
+        if not replies:
+            log.warning("tick %d: no fault injector answered; process faults of this tick skipped", k)
+            return
+        for f in fl.process_actions_at(plan, k):
+            want_alive = f.kind == "restart"
+            if f.kind == "freeze":
+                continue
+            deadline = time.monotonic() + timeout_s
+            with world._lock:
+                # a restart must first be seen dead, then alive again
+                while time.monotonic() < deadline:
+                    if want_alive and world.alive[f.agent] and world.incarnations[f.agent] > before[f.agent]:
+                        break
+                    if not want_alive and not world.alive[f.agent]:
+                        break
+                    world._lock.wait(0.05)
+
+    def frozen(k: int) -> set[int]:
+        return {f.agent for f in plan.process if f.kind == "freeze" and f.at_tick <= k
+                and (f.until_tick is None or k < f.until_tick)}
+
+    return before_tick, frozen
