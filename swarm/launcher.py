@@ -131,25 +131,75 @@ def default_run_name(scenario_name: str) -> str:
     return f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
 
-def _start_injector(plan, sup: Supervisor, run_name: str, endpoint: str, agent_argv: list[str], env):
-    """A Zenoh client in the launcher answering the world's ``faults/tick`` queries."""
+def _open_monitor(run_name: str, endpoint: str):
+    """The launcher's own Zenoh client (opened once the world's router listens)."""
     from swarm.emulate import open_transport
-    from swarm.injector import ProcessInjector
     deadline = time.monotonic() + 30
-    while True:   # the world's router may take a moment to listen
+    while True:
         try:
-            t = open_transport(run_name, connect=[endpoint], open_timeout_s=5.0)
-            break
+            return open_transport(run_name, connect=[endpoint], open_timeout_s=5.0)
         except ConnectionError:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.1)
+
+
+class StateMonitor:
+    """Keeps the world's ``state`` stream, so a run whose world dies still leaves
+    its trajectory behind (:func:`write_world_lost`)."""
+
+    def __init__(self, transport, sc):
+        from swarm import messages
+        self.sc = sc
+        self.dec = messages.Decoder("launcher")
+        self.poses: dict[int, list] = {}
+        self._h = transport.subscribe("state", self._on_state)
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        m = self.dec.decode("state", payload, key)
+        if m is not None and m["n"] == self.sc.n:
+            self.poses[m["k"]] = m["pose"]
+
+    def close(self) -> None:
+        self._h.close()
+
+
+def write_world_lost(out_dir: Path, sc, monitor: StateMonitor) -> dict:
+    """summary.json (complete = false, world_lost = true) and trajectory.npz from the state stream."""
+    import numpy as np
+    from swarm import metrics
+    from swarm.physics import Physics
+    from swarm.recorder import Recorder
+    phys = Physics(sc)
+    rec = Recorder(sc, "lockstep")
+    width = phys.pose.shape[1]
+    rec.state(0, phys.pose, phys.points(), phys.formation_error(phys.points()))
+    for k in sorted(monitor.poses):
+        if k + 1 >= sc.ticks:
+            break
+        phys.pose = np.asarray(monitor.poses[k], dtype=float).reshape(sc.n, width)
+        p = phys.points()
+        rec.state(k + 1, phys.pose, p, phys.formation_error(p))
+    rec.a["alive"][:] = False
+    rec.extra.update(world_lost=True, note="the world process died; only poses were recovered "
+                     "(from its state stream); trigger and control arrays are empty")
+    s = rec.write(out_dir, complete=False, violations=phys.violations, qp=type("Q", (), {"solves": 0, "fallbacks": 0})())
+    for key in ("tau1", "tau2", "tau"):
+        s[key] = None
+    from swarm.results import write_summary
+    write_summary(out_dir, s)
+    return s
+
+
+def _start_injector(plan, sup: Supervisor, t, agent_argv: list[str], env):
+    """The launcher's answer to the world's ``faults/tick`` queries."""
+    from swarm.injector import ProcessInjector
     count = [0]
 
     def spawn(i: int) -> subprocess.Popen:
         count[0] += 1
         return sup.start(f"agent-{i}-restart-{count[0]}", agent_argv + ["--id", str(i)], env)
-    return ProcessInjector(plan, t, sup.agent_pids, spawn), t
+    return ProcessInjector(plan, t, sup.agent_pids, spawn)
 
 
 def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "lockstep",
@@ -201,7 +251,7 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
     if main_thread:          # signal handlers can only be set from the main thread
         signal.signal(signal.SIGINT, on_int)
         signal.signal(signal.SIGTERM, on_int)
-    injector = inj_transport = None
+    injector = monitor = mon_transport = None
     try:
         world = sup.start("world", world_argv, env)
         time.sleep(0.05)
@@ -214,9 +264,11 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
                     sup.agent_pids[int(parts[1])] = int(parts[2])
         reader = threading.Thread(target=read_pids, daemon=True)
         reader.start()
+        mon_transport = _open_monitor(run_name, endpoint)
+        monitor = StateMonitor(mon_transport, sc)
         if plan.process:
-            injector, inj_transport = _start_injector(plan, sup, run_name, endpoint, py + ["agent"] + common
-                                                      + ["--connect", endpoint], env)
+            injector = _start_injector(plan, sup, mon_transport, py + ["agent"] + common + ["--connect", endpoint],
+                                       env)
         while world.poll() is None:
             if interrupted.is_set():
                 code = EXIT_INT
@@ -239,8 +291,19 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
         if injector is not None:
             meta["process_faults"] = injector.log
             injector.close()
-            inj_transport.close()
         sup.stop_all()
+        world_rc = sup.procs["world"].returncode if "world" in sup.procs else None
+        if monitor is not None:
+            monitor.close()
+            if world_rc is not None and world_rc < 0 and world_rc != -signal.SIGTERM:
+                if not quiet:
+                    print(f"swarm run: the world died (signal {-world_rc}); saving the poses it streamed",
+                          file=sys.stderr)
+                write_world_lost(out_dir, sc, monitor)
+                if code == EXIT_OK:
+                    code = 1
+        if mon_transport is not None:
+            mon_transport.close()
         if main_thread:
             signal.signal(signal.SIGINT, old_int)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)

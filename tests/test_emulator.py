@@ -152,7 +152,7 @@ def test_world_survives_garbage_on_its_keys(tmp_path):
 # ------------------------------------------------------------ real processes
 
 def _no_leftovers(run_name: str) -> list[str]:
-    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    out = subprocess.run(["ps", "-ww", "-eo", "pid,args"], capture_output=True, text=True).stdout
     return [line for line in out.splitlines() if run_name in line and "ps -eo" not in line]
 
 

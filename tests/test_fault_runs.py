@@ -8,6 +8,7 @@ reference simulator run with the same plan, bit for bit.
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 import warnings
@@ -135,3 +136,76 @@ def test_drop_half_the_events_on_real_processes(tmp_path):
     assert s["tau1_per_agent"] == ref["tau1_per_agent"]
     ev = s["faults"]["event"]
     assert ev["dropped"] > 0 and abs(ev["dropped"] / ev["received"] - 0.5) < 0.1
+
+
+# ------------------------------------------------------------- process faults
+
+PROCESS_FAULTS = ["kill 2 at 100", "freeze 1 at 200 for 50", "restart 3 at 300"]
+
+
+@pytest.mark.multiprocess
+def test_kill_freeze_restart_and_replay(tmp_path):
+    runs = []
+    for rep in range(2):
+        code, out, s = launch("paper-complete", sets=["ticks=450"], fault_specs=PROCESS_FAULTS,
+                              out=str(tmp_path / f"r{rep}"), run_name=f"pf{rep}-{os.getpid()}",
+                              no_recording=True, quiet=True)
+        assert code == 0 and s["complete"]
+        runs.append((s, results.read_trajectory(out), out))
+    (s, traj, out), (s2, traj2, _) = runs
+    # the same plan replays exactly
+    assert np.array_equal(traj["p"], traj2["p"])
+    states = [(c["tick"], c["agent"], c["state"]) for c in s["agents"]["state_changes"]]
+    assert (100, 2, "dead") in states
+    assert (200, 1, "frozen") in states and (250, 1, "alive") in states
+    assert (300, 3, "dead") in states and (300, 3, "restarted") in states
+    p = traj["p"]
+    # the killed robot stops and stays, an obstacle the others still sense
+    assert np.abs(p[101:, 2] - p[101, 2]).max() == 0.0
+    assert not traj["alive"][101:, 2].any()
+    # the frozen one is held still by the world, and moves again after SIGCONT
+    assert np.abs(p[201:250, 1] - p[201, 1]).max() == 0.0
+    assert np.abs(p[260:, 1] - p[260, 1]).max() > 0
+    # the restarted agent triggers on its first tick
+    assert traj["triggered"][300, 3]
+    assert sum(s["agents"]["timeouts"]) == 0
+    assert s["min_distance"] >= 0.35 - 1e-3
+    launch_meta = json.loads((out / "launch.json").read_text())
+    assert [a["action"] for a in launch_meta["process_faults"]] == ["killed", "frozen", "resumed", "restarted"]
+
+
+@pytest.mark.multiprocess
+def test_world_loss_ends_agents_cleanly(tmp_path):
+    """SIGKILL the world mid-run: every agent exits with a clear message; nothing is left running."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    run_name = f"wl-{os.getpid()}"
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "swarm.cli", "run", "paper-complete", "--set", "ticks=100000",
+                          "--out", str(out), "--run", run_name, "--no-recording"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        world_pid = None
+        while time.monotonic() < deadline and world_pid is None:
+            ps = subprocess.run(["ps", "-ww", "-eo", "pid,args"], capture_output=True, text=True).stdout
+            for line in ps.splitlines():
+                if run_name in line and " world " in line:
+                    world_pid = int(line.split()[0])
+            time.sleep(0.2)
+        assert world_pid is not None
+        time.sleep(2.0)
+        os.kill(world_pid, signal.SIGKILL)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert "the world vanished" in stderr
+    assert p.returncode != 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] is False and s.get("world_lost") is True and s["ticks"] > 0
+    time.sleep(0.5)
+    ps = subprocess.run(["ps", "-ww", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    assert [l for l in ps.splitlines() if run_name in l and "ps -eo" not in l] == []
