@@ -207,9 +207,12 @@ class CallbackGuard:
             return None
 
     def record(self, kind: str, key: str, exc: BaseException) -> None:
-        """Count one failure and log it (fully the first time per key)."""
+        """Log one failure (fully the first time per key), then count it.
+
+        Counting last means that once :attr:`errors` reaches n, the n-th
+        failure has been logged too.
+        """
         with self._lock:
-            self.errors += 1
             first = (kind, key) not in self._logged
             self._logged.add((kind, key))
         if first:
@@ -220,6 +223,8 @@ class CallbackGuard:
         else:
             logger.debug("transport %s: %s callback for key %r raised again: %r",
                          self.name, kind, key, exc)
+        with self._lock:
+            self.errors += 1
 
 
 # --------------------------------------------------------------------------

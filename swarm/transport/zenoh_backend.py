@@ -22,17 +22,32 @@ Behaviour of zenoh 1.10.2 this module relies on (measured, see the tests and
   time is up, then raises :class:`ConnectionError` naming the endpoints;
 * ``ZENOH_RUNTIME`` is read once, at the first ``zenoh.open`` of the
   process; an invalid value makes that ``open`` panic
-  (``pyo3_runtime.PanicException``);
+  (``pyo3_runtime.PanicException``).  The compact layout of DESIGN.md cuts a
+  client from 7-8 threads to 3-4, but a *router* on it deadlocks under load
+  (see :func:`zenoh_runtime_env`): give it to clients only;
 * zenoh-python runs each callback-declared subscriber, queryable and
-  liveliness subscriber on its own Python thread (``pyo3-closure``) unless
-  the callback is declared ``indirect=False`` (``direct_callbacks=True``
-  here), in which case it runs on the Zenoh network thread;
+  liveliness subscriber on its own, non-daemon Python thread
+  (``pyo3-closure``), which keeps the process from exiting until the entity
+  is undeclared (atexit runs too late for that).  Here every entity is
+  declared ``indirect=False``: Zenoh's network thread only queues the sample
+  for one of this transport's two daemon dispatcher threads, so user
+  callbacks run in arrival order, off the network thread, and an unclosed
+  transport never blocks exit;
+* ``Publisher.matching_status`` is a ``MatchingStatus`` object (always
+  truthy); its ``.matching`` is the boolean;
 * liveliness is aggregated per key: a watcher sees a key appear when its
   first token is declared and vanish when its last one goes; a SIGKILLed
   client's token is reported gone in a few ms; a frozen one only after the
   link lease (10 s);
-* closing a session whose router is gone returns at once; ``close`` is
-  nevertheless bounded by ``close_timeout_s``.
+* a client reconnects by itself to a router that restarts on the same
+  endpoint and re-declares its subscribers, queryables and tokens;
+* with the router gone, ``put`` returns at once (nothing to route to) and
+  closing the session returns at once; a ``CongestionControl.BLOCK`` put
+  towards a *frozen* peer blocks (the GIL released) for up to
+  ``transport/link/tx/queue/congestion_control/block/wait_before_close``
+  (5 s), then the link is closed; ``close`` is bounded by
+  ``close_timeout_s`` regardless;
+* a ``get`` that no queryable matches returns at once, not at its timeout.
 
 Zenoh is imported lazily, when the first transport is created, so that
 ``import swarm.transport`` stays light.
@@ -43,6 +58,8 @@ from __future__ import annotations
 import atexit
 import json
 import logging
+import os
+import queue
 import socket
 import threading
 import time
@@ -77,27 +94,38 @@ ZENOH_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), "
 _MODES = ("client", "peer", "router")
 
 
-def zenoh_runtime_env() -> dict[str, str]:
+def zenoh_runtime_env(mode: str = "client") -> dict[str, str]:
     """Environment entries to give a child process before it opens Zenoh.
 
     The launcher merges this into each child's environment.  It must be in the
     environment before the child's first ``zenoh.open`` (Zenoh reads it once,
     when its runtime starts).
 
-    :returns: ``{"ZENOH_RUNTIME": ZENOH_RUNTIME}``.
+    Only for client processes: a *router* on this single-worker runtime
+    deadlocks under load (its one worker blocks in the receive path, waiting
+    to forward a ``CongestionControl.BLOCK`` message into a transmit queue
+    that only that same worker would drain; reproduced with
+    ``bench/transport_latency.py --fanout 6 --runtime all``).
+
+    :param mode: the session mode the child will open (``"client"``,
+        ``"peer"`` or ``"router"``).
+    :returns: ``{"ZENOH_RUNTIME": ZENOH_RUNTIME}`` for clients and peers,
+        ``{}`` for routers (Zenoh's default runtime).
     """
-    return {"ZENOH_RUNTIME": ZENOH_RUNTIME}
+    if mode not in _MODES:
+        raise ValueError(f"invalid zenoh mode {mode!r}: expected one of {_MODES}")
+    return {} if mode == "router" else {"ZENOH_RUNTIME": ZENOH_RUNTIME}
 
 
 def apply_zenoh_runtime_env(environ: Any = None) -> bool:
     """Put :data:`ZENOH_RUNTIME` into this process's environment if absent.
 
-    Only has an effect if called before the process's first ``zenoh.open``.
+    Only has an effect if called before the process's first ``zenoh.open``,
+    and only meant for client processes (see :func:`zenoh_runtime_env`).
 
     :param environ: the mapping to update (default ``os.environ``).
     :returns: whether the value was set (False if already present).
     """
-    import os
     env = os.environ if environ is None else environ
     if "ZENOH_RUNTIME" in env:
         return False
@@ -166,8 +194,8 @@ def build_config_entries(mode: str, connect: Sequence[str], listen: Sequence[str
         ("listen/exit_on_failure", True),
         ("connect/endpoints", connect),
         ("timestamping/enabled", False),
-        # SHM segments would outlive SIGKILLed processes and each provider
-        # reserves a 16 MB pool (too much for 200 agents in a container).
+        # Messages are small; a SHM provider would reserve a 16 MB pool per
+        # process (the default pool_size): too much for 200 agents.
         ("transport/shared_memory/enabled", False),
         ("adminspace/enabled", False),
     ]
@@ -188,31 +216,93 @@ def build_config_entries(mode: str, connect: Sequence[str], listen: Sequence[str
 class _Handle:
     """A declared Zenoh entity owned by a :class:`ZenohTransport`.
 
-    ``close()`` undeclares it; idempotent and thread-safe.
+    Created before the entity is declared (its callback checks
+    :attr:`active`, so that nothing queued for it runs once it is closed).
+    ``close()`` undeclares it; idempotent, thread-safe, never raises.
     """
 
-    __slots__ = ("_owner", "_entity", "kind", "key", "_closed", "__weakref__")
+    __slots__ = ("_owner", "entity", "kind", "key", "active")
 
-    def __init__(self, owner: "ZenohTransport", entity: Any, kind: str, key: str) -> None:
+    def __init__(self, owner: "ZenohTransport", kind: str, key: str) -> None:
         self._owner = owner
-        self._entity = entity
+        self.entity: Any = None
         self.kind = kind
         self.key = key
-        self._closed = False
+        self.active = True
 
     def __repr__(self) -> str:
-        return f"<{self.kind} {self.key!r}{' closed' if self._closed else ''}>"
+        return f"<{self.kind} {self.key!r}{'' if self.active else ' closed'}>"
 
     def close(self) -> None:
         """Undeclare the entity.  Idempotent; never raises."""
-        if self._closed:
+        if not self.active:
             return
-        self._closed = True
+        self.active = False
         self._owner._handles.pop(id(self), None)
+        entity, self.entity = self.entity, None
+        if entity is None:
+            return
         try:
-            self._entity.undeclare()
+            entity.undeclare()
         except Exception as exc:  # noqa: BLE001 - e.g. session already closed
             logger.debug("undeclare %r: %r", self, exc)
+
+
+_STOP = object()
+
+
+class _Dispatcher:
+    """One daemon thread that runs queued callback jobs in FIFO order.
+
+    Zenoh hands samples to a tiny callback on its own network thread
+    (``indirect=False``); that callback only queues a job here, so user
+    callbacks run one at a time, in arrival order, off the network thread, and
+    may block or call :meth:`ZenohTransport.get`.  The thread is started on
+    first use and is a daemon, so it never keeps a process alive.
+
+    :param name: thread name.
+    """
+
+    def __init__(self, name: str) -> None:
+        self._name = name
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._stopped = False
+
+    def submit(self, job: Callable[[], None]) -> None:
+        """Queue ``job`` (dropped once stopped)."""
+        if self._stopped:
+            return
+        if self._thread is None:
+            with self._lock:
+                if self._thread is None and not self._stopped:
+                    thread = threading.Thread(target=self._run, name=self._name,
+                                              daemon=True)
+                    thread.start()
+                    self._thread = thread
+        self._queue.put(job)
+
+    def on_thread(self) -> bool:
+        """Whether the caller is this dispatcher's thread."""
+        return threading.current_thread() is self._thread
+
+    def _run(self) -> None:
+        """Thread body: run jobs until stopped."""
+        while True:
+            job = self._queue.get()
+            if job is _STOP or self._stopped:
+                return
+            job()
+
+    def stop(self, timeout_s: float) -> None:
+        """Stop (queued jobs are dropped) and join for at most ``timeout_s`` s."""
+        with self._lock:
+            self._stopped = True
+            thread = self._thread
+        self._queue.put(_STOP)
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout_s)
 
 
 class ZenohTransport:
@@ -230,16 +320,25 @@ class ZenohTransport:
     :param open_timeout_s: how long to keep trying the connect endpoints
         before raising :class:`ConnectionError`, s (default 10).
     :param close_timeout_s: upper bound on :meth:`close`, s (default 2).
-    :param express: publish (and reply) without batching; lower latency for
-        the small, sparse messages of a lockstep run.
-    :param direct_callbacks: run callbacks on Zenoh's network thread instead
-        of one Python thread per subscription (fewer threads, lower latency,
-        but a callback that blocks, or calls :meth:`get`, stalls the whole
-        session; keep False unless callbacks only enqueue).
-    :raises ValueError: on a bad run name, mode or endpoint.
+    :param express: publish, query and reply without batching.  Off by
+        default: on loopback it measured no faster (pub/sub round trip
+        equal or ~10 % slower with it; ``bench/transport_latency.py
+        --express``), since Zenoh already sends a lone message at once.
+    :param direct_callbacks: run user callbacks on Zenoh's network thread
+        instead of this transport's dispatcher threads (one thread fewer and
+        a few µs less latency, but a callback that blocks, or calls
+        :meth:`get`, then stalls the whole session).
+    :raises ValueError: on a bad run name, mode, endpoint or config entry.
     :raises ConnectionError: if the connect endpoints cannot be reached
         within ``open_timeout_s``.
     :raises OSError: if a listen endpoint cannot be bound.
+
+    Callbacks: subscriber and liveliness callbacks run one at a time, in
+    arrival order, on one daemon thread (``swarm-sub-<run>``); query handlers
+    on another (``swarm-query-<run>``), so a subscriber callback may call
+    :meth:`get` even on this transport's own queryables.  A query handler
+    must not ``get`` from a queryable of the same transport (it would wait
+    for itself until the timeout).  Nothing queued runs after :meth:`close`.
 
     Attributes:
         run: the run name.
@@ -253,7 +352,7 @@ class ZenohTransport:
                  listen: Iterable[str] = (), user: str | None = None,
                  password: str | None = None, extra_config: dict[str, Any] | None = None,
                  open_timeout_s: float = 10.0, close_timeout_s: float = 2.0,
-                 express: bool = True, direct_callbacks: bool = False) -> None:
+                 express: bool = False, direct_callbacks: bool = False) -> None:
         self.run = validate_run(run)
         self.mode = mode
         self.connect = list(connect)
@@ -267,6 +366,8 @@ class ZenohTransport:
         self._handles: dict[int, _Handle] = {}
         self._publishers: dict[str, Any] = {}
         self._closed = False
+        self._sub_dispatch = _Dispatcher(f"swarm-sub-{run}")
+        self._query_dispatch = _Dispatcher(f"swarm-query-{run}")
         entries = build_config_entries(mode, self.connect, self.listen, user, password,
                                        extra_config, open_timeout_s)
         self._z = _zenoh()
@@ -284,10 +385,14 @@ class ZenohTransport:
                 config.insert_json5(path, json.dumps(value))
             except Exception as exc:  # ZError
                 raise ValueError(f"invalid zenoh config {path}={value!r}: {exc}") from None
+        if self.mode == "router" and "worker_threads: 1" in os.environ.get("ZENOH_RUNTIME", ""):
+            logger.warning("zenoh router session for run %r on a single-worker ZENOH_RUNTIME: "
+                           "routing may deadlock under load; run routers on Zenoh's "
+                           "default runtime", self.run)
         t0 = time.monotonic()
         try:
             session = z.open(config)
-        except Exception as exc:  # ZError; a PanicException is not an Exception
+        except Exception as exc:  # ZError (a PanicException is no Exception)
             msg = str(exc).split(" at /", 1)[0]
             if "listener" in msg.lower() or "bind" in msg.lower():
                 raise OSError(f"zenoh {self.mode} session for run {self.run!r} cannot "
@@ -295,7 +400,7 @@ class ZenohTransport:
             raise ConnectionError(
                 f"zenoh {self.mode} session for run {self.run!r} could not reach "
                 f"{self.connect} within {open_timeout_s:g} s "
-                f"(failed after {time.monotonic() - t0:.2f} s): {msg}") from None
+                f"(gave up after {time.monotonic() - t0:.2f} s): {msg}") from None
         logger.debug("zenoh %s session %s open for run %r (connect=%s listen=%s) in %.3f s",
                      self.mode, session.zid(), self.run, self.connect, self.listen,
                      time.monotonic() - t0)
@@ -304,6 +409,12 @@ class ZenohTransport:
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"<ZenohTransport run={self.run!r} mode={self.mode} {state}>"
+
+    def __enter__(self) -> "ZenohTransport":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     # ---- introspection ----------------------------------------------------
 
@@ -329,8 +440,8 @@ class ZenohTransport:
         return [str(z) for z in self._session.info.routers_zid()]
 
     def wait_for_router(self, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:
-        """Wait until the session is connected to a router (e.g. after the
-        router restarted).  A router session returns True at once.
+        """Wait until the session is connected to a router (e.g. again, after
+        the router restarted).  A router session returns True at once.
 
         :param timeout_s: deadline, s.
         :param poll_s: polling interval, s.
@@ -339,33 +450,36 @@ class ZenohTransport:
         if self.mode == "router":
             return not self._closed
         deadline = time.monotonic() + timeout_s
-        while True:
+        while not self._closed:
             if self.connected_routers():
                 return True
             if time.monotonic() >= deadline:
                 return False
             time.sleep(poll_s)
+        return False
 
     def has_subscribers(self, key: str) -> bool:
-        """Whether some subscriber (here or remote) matches ``key`` now,
-        as far as this session knows (Zenoh matching status)."""
+        """Whether a subscriber (here or remote) matches ``key`` now, as far
+        as this session knows (Zenoh publisher matching status)."""
         pub = self._publisher(self._full(key))
-        return bool(pub is not None and pub.matching_status)
+        return pub is not None and bool(pub.matching_status.matching)
 
     def wait_for_subscribers(self, key: str, timeout_s: float = 5.0,
-                             poll_s: float = 0.005) -> bool:
+                             poll_s: float = 0.002) -> bool:
         """Wait until :meth:`has_subscribers` is true for ``key``.
 
         :param timeout_s: deadline, s.
         :param poll_s: polling interval, s.
+        :returns: whether a subscriber matches.
         """
         deadline = time.monotonic() + timeout_s
-        while True:
+        while not self._closed:
             if self.has_subscribers(key):
                 return True
-            if time.monotonic() >= deadline or self._closed:
+            if time.monotonic() >= deadline:
                 return False
             time.sleep(poll_s)
+        return False
 
     # ---- helpers ----------------------------------------------------------
 
@@ -374,29 +488,43 @@ class ZenohTransport:
         validate_key_expr(key_expr)
         return self._prefix + key_expr
 
-    def _callback(self, fn: Callable[[Any], None]) -> Any:
-        """Wrap ``fn`` in the handler type matching ``direct_callbacks``."""
-        return self._z.handlers.Callback(fn, indirect=not self._direct)
-
-    def _register(self, entity: Any, kind: str, key: str) -> _Handle:
-        """Track a declared entity so that close() undeclares it."""
-        handle = _Handle(self, entity, kind, key)
+    def _new_handle(self, kind: str, key: str) -> _Handle:
+        """Create and track a handle (before declaring its entity)."""
+        handle = _Handle(self, kind, key)
         with self._lock:
+            if self._closed:
+                raise RuntimeError(f"{self!r}: cannot declare {kind} on a closed transport")
             self._handles[id(handle)] = handle
-            closed = self._closed
-        if closed:  # close() raced with this declaration
-            handle.close()
-            raise RuntimeError(f"{self!r}: closed during declaration")
         return handle
 
-    def _check_open(self, what: str) -> None:
-        """Raise RuntimeError if the transport is closed."""
-        if self._closed:
-            raise RuntimeError(f"{self!r}: cannot declare {what} on a closed transport")
+    def _attach(self, handle: _Handle, entity: Any) -> _Handle:
+        """Give ``handle`` its declared entity; undeclare at once if closed
+        meanwhile (close() raced with the declaration)."""
+        handle.entity = entity
+        if not handle.active or self._closed:
+            handle.active = True
+            handle.close()
+            raise RuntimeError(f"{self!r}: closed during declaration of {handle!r}")
+        return handle
+
+    def _run_later(self, dispatcher: _Dispatcher, handle: _Handle, kind: str,
+                   key: str, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` guarded, on ``dispatcher`` (or inline if
+        ``direct_callbacks``), unless ``handle`` is closed by then."""
+        guard = self._guard
+
+        def job() -> None:
+            if handle.active:
+                guard.call(kind, key, fn, *args)
+
+        if self._direct:
+            job()
+        else:
+            dispatcher.submit(job)
 
     def _publisher(self, full_key: str) -> Any:
-        """Return the cached publisher of ``full_key`` (declared on first use);
-        None once closed."""
+        """Return the cached publisher of ``full_key`` (declared on first
+        use); None once closed."""
         pub = self._publishers.get(full_key)
         if pub is not None:
             return pub
@@ -419,8 +547,10 @@ class ZenohTransport:
         queue (congestion control BLOCK), fire and forget.  No-op once closed.
 
         :raises ValueError: if ``key`` is not a valid key expression.
+        :raises TypeError: if ``payload`` is not bytes-like.
         """
         full = self._full(key)
+        data = payload if isinstance(payload, bytes) else bytes(payload)
         if self._closed:
             logger.debug("%r: put on %r after close dropped", self, key)
             return
@@ -428,7 +558,7 @@ class ZenohTransport:
         if pub is None:
             return
         try:
-            pub.put(payload)
+            pub.put(data)
         except Exception:
             if self._closed:  # lost a race with close()
                 return
@@ -438,68 +568,94 @@ class ZenohTransport:
         """Call ``callback(key, payload)`` for each sample matching
         ``key_expr``; ``key`` is run-relative.  Exceptions are contained."""
         full = self._full(key_expr)
-        self._check_open("subscriber")
-        prefix, guard, put_kind = self._prefix, self._guard, self._z.SampleKind.PUT
+        handle = self._new_handle("subscriber", key_expr)
+        prefix, put_kind = self._prefix, self._z.SampleKind.PUT
 
-        def on_sample(sample: Any) -> None:
-            key = key_expr
+        def on_sample(sample: Any) -> None:  # Zenoh network thread
             try:
                 if sample.kind != put_kind:
                     return
                 key = strip_prefix(prefix, str(sample.key_expr))
-                callback(key, sample.payload.to_bytes())
+                payload = sample.payload.to_bytes()
             except BaseException as exc:  # noqa: BLE001 - never into Zenoh
-                guard.record("subscriber", key, exc)
+                self._guard.record("subscriber", key_expr, exc)
+                return
+            self._run_later(self._sub_dispatch, handle, "subscriber", key,
+                            callback, key, payload)
 
-        sub = self._session.declare_subscriber(full, self._callback(on_sample))
-        return self._register(sub, "subscriber", key_expr)
+        try:
+            sub = self._session.declare_subscriber(
+                full, self._z.handlers.Callback(on_sample, indirect=False))
+        except BaseException:
+            handle.close()
+            raise
+        return self._attach(handle, sub)
 
     def queryable(self, key_expr: str, handler: QueryHandler) -> _Handle:
         """Answer ``get`` on ``key_expr`` with ``handler(key, payload)``; a
         ``bytes`` result is replied on the query's own key, ``None`` means no
-        reply.  Exceptions are contained (the query then gets no reply)."""
+        reply.  Exceptions are contained (the query then gets no reply from
+        this queryable, and completes without waiting for the timeout)."""
         full = self._full(key_expr)
-        self._check_open("queryable")
-        prefix, guard, express = self._prefix, self._guard, self._express
+        handle = self._new_handle("queryable", key_expr)
+        prefix, express = self._prefix, self._express
 
-        def on_query(query: Any) -> None:
-            key = key_expr
+        def answer(query: Any, key: str, payload: bytes) -> None:  # dispatcher
             try:
-                query_key = query.key_expr
-                key = strip_prefix(prefix, str(query_key))
-                zpayload = query.payload
-                payload = zpayload.to_bytes() if zpayload is not None else b""
-                reply = handler(key, payload)
-                if reply is not None:
-                    if not isinstance(reply, (bytes, bytearray, memoryview)):
-                        raise TypeError(f"query handler returned {type(reply).__name__}, "
-                                        "expected bytes or None")
-                    query.reply(query_key, bytes(reply), express=express)
-            except BaseException as exc:  # noqa: BLE001 - never into Zenoh
-                guard.record("queryable", key, exc)
+                if handle.active:
+                    reply = handler(key, payload)
+                    if reply is not None:
+                        if not isinstance(reply, (bytes, bytearray, memoryview)):
+                            raise TypeError(f"query handler returned "
+                                            f"{type(reply).__name__}, expected bytes or None")
+                        query.reply(query.key_expr, bytes(reply), express=express)
             finally:
                 try:
                     query.drop()  # finalise now, so the querier need not time out
                 except Exception:  # noqa: BLE001
                     pass
 
-        qbl = self._session.declare_queryable(full, self._callback(on_query))
-        return self._register(qbl, "queryable", key_expr)
+        def on_query(query: Any) -> None:  # Zenoh network thread
+            try:
+                key = strip_prefix(prefix, str(query.key_expr))
+                zpayload = query.payload
+                payload = zpayload.to_bytes() if zpayload is not None else b""
+            except BaseException as exc:  # noqa: BLE001 - never into Zenoh
+                self._guard.record("queryable", key_expr, exc)
+                query.drop()
+                return
+            if self._direct:
+                self._guard.call("queryable", key, answer, query, key, payload)
+                return
+            if self._query_dispatch._stopped:
+                query.drop()
+                return
+            self._query_dispatch.submit(
+                lambda: self._guard.call("queryable", key, answer, query, key, payload))
+
+        try:
+            qbl = self._session.declare_queryable(
+                full, self._z.handlers.Callback(on_query, indirect=False))
+        except BaseException:
+            handle.close()
+            raise
+        return self._attach(handle, qbl)
 
     def get(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> list[bytes]:
         """Query ``key`` and return every reply payload (all matching
-        queryables, no consolidation).  Returns when every queryable has
+        queryables, no consolidation), as soon as every queryable has
         answered, or after ``timeout_s`` with what arrived; ``[]`` once closed.
 
         :param timeout_s: deadline for the replies, s.
         """
         full = self._full(key)
+        data = payload if isinstance(payload, bytes) else bytes(payload)
         if self._closed:
             return []
         z = self._z
         try:
             replies = self._session.get(
-                full, payload=bytes(payload) if payload else None,
+                full, payload=data if data else None,
                 target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
                 congestion_control=z.CongestionControl.BLOCK, express=self._express,
                 timeout=timeout_s)
@@ -521,41 +677,53 @@ class ZenohTransport:
         """Declare presence on ``key`` until the token or the session closes
         (or the process dies: then it vanishes within milliseconds)."""
         full = self._full(key)
-        self._check_open("liveliness token")
-        token = self._session.liveliness().declare_token(full)
-        return self._register(token, "token", key)
+        handle = self._new_handle("token", key)
+        try:
+            token = self._session.liveliness().declare_token(full)
+        except BaseException:
+            handle.close()
+            raise
+        return self._attach(handle, token)
 
     def watch_liveliness(self, key_expr: str, callback: LivelinessCallback,
                          history: bool = True) -> _Handle:
         """Call ``callback(key, alive)`` when tokens on ``key_expr`` appear or
-        vanish (aggregated per key); with ``history`` the keys alive now are
-        reported first (asynchronously, like any other change)."""
+        vanish (aggregated per key: alive at the first token, gone with the
+        last); with ``history`` the keys alive now are reported first.
+        Reports are asynchronous, on the subscriber dispatcher thread."""
         full = self._full(key_expr)
-        self._check_open("liveliness watcher")
-        prefix, guard, put_kind = self._prefix, self._guard, self._z.SampleKind.PUT
+        handle = self._new_handle("liveliness watcher", key_expr)
+        prefix, put_kind = self._prefix, self._z.SampleKind.PUT
 
-        def on_change(sample: Any) -> None:
-            key = key_expr
+        def on_change(sample: Any) -> None:  # Zenoh network thread
             try:
                 key = strip_prefix(prefix, str(sample.key_expr))
-                callback(key, sample.kind == put_kind)
+                alive = sample.kind == put_kind
             except BaseException as exc:  # noqa: BLE001 - never into Zenoh
-                guard.record("liveliness", key, exc)
+                self._guard.record("liveliness", key_expr, exc)
+                return
+            self._run_later(self._sub_dispatch, handle, "liveliness", key,
+                            callback, key, alive)
 
-        sub = self._session.liveliness().declare_subscriber(
-            full, self._callback(on_change), history=history)
-        return self._register(sub, "liveliness watcher", key_expr)
+        try:
+            sub = self._session.liveliness().declare_subscriber(
+                full, self._z.handlers.Callback(on_change, indirect=False),
+                history=history)
+        except BaseException:
+            handle.close()
+            raise
+        return self._attach(handle, sub)
 
     # ---- closing ----------------------------------------------------------
 
     def close(self) -> None:
         """Undeclare every subscriber, watcher, queryable, token and publisher
-        this transport declared, then close the session.
+        this transport declared, stop its dispatcher threads, close the session.
 
-        Idempotent, never raises, bounded by ``close_timeout_s`` (the work is
-        done on a helper thread; if it overruns, a warning is logged and the
-        process may exit regardless).  Safe from atexit, from a signal
-        handler and from inside a callback.
+        Idempotent and never raises.  Bounded by ``close_timeout_s``: the work
+        runs on a helper thread and, if it overruns, a warning is logged and
+        close returns anyway.  Safe from atexit, from a signal handler and
+        from inside a callback.
         """
         with self._lock:
             if self._closed:
@@ -567,7 +735,7 @@ class ZenohTransport:
             pass
         try:
             worker = threading.Thread(target=self._teardown, daemon=True,
-                                      name=f"zenoh-close-{self.run}")
+                                      name=f"swarm-close-{self.run}")
             worker.start()
         except RuntimeError:  # no new threads (interpreter shutting down)
             self._teardown()
@@ -578,7 +746,8 @@ class ZenohTransport:
                            self, self._close_timeout_s)
 
     def _teardown(self) -> None:
-        """Undeclare listeners first, then tokens, publishers; close session.
+        """Undeclare listeners first, then tokens and publishers; stop the
+        dispatchers; close the session.
 
         Reads the registries without taking the lock (the thread that called
         close() may hold it, e.g. when close runs in a signal handler).
@@ -593,14 +762,11 @@ class ZenohTransport:
             except Exception as exc:  # noqa: BLE001
                 logger.debug("undeclare publisher: %r", exc)
         self._publishers.clear()
+        share = max(self._close_timeout_s / 4, 0.05)
+        self._sub_dispatch.stop(share)
+        self._query_dispatch.stop(share)
         try:
             self._session.close()
         except Exception as exc:  # noqa: BLE001
             logger.debug("%r: session close: %r", self, exc)
         logger.debug("%r: closed", self)
-
-    def __enter__(self) -> "ZenohTransport":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -1,0 +1,561 @@
+"""Transport backends without processes: the in-memory bus, key expressions,
+config building.  Fast; part of the default suite.  (The Zenoh backend across
+processes is in ``test_transport_zenoh.py``, marked ``multiprocess``.)"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import subprocess
+import sys
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarm.transport import MemoryBus, Transport
+from swarm.transport.memory import (
+    CallbackGuard,
+    key_expr_intersects,
+    run_prefix,
+    strip_prefix,
+    validate_key_expr,
+    validate_run,
+)
+from swarm.transport.zenoh_backend import (
+    ZENOH_RUNTIME,
+    apply_zenoh_runtime_env,
+    build_config_entries,
+    free_tcp_endpoint,
+    zenoh_runtime_env,
+)
+
+
+@pytest.fixture
+def bus() -> MemoryBus:
+    return MemoryBus()
+
+
+# --------------------------------------------------------------------------
+# package hygiene
+# --------------------------------------------------------------------------
+
+def test_import_does_not_load_zenoh() -> None:
+    code = ("import sys, swarm.transport, swarm.transport.memory, "
+            "swarm.transport.zenoh_backend; "
+            "print('zenoh' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60)
+    assert out.stdout.strip() == "False"
+
+
+def test_memory_transport_is_a_transport(bus: MemoryBus) -> None:
+    assert isinstance(bus.transport("r"), Transport)
+
+
+# --------------------------------------------------------------------------
+# names and key expressions
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("run", ["r", "run-1", "a.b_c", "X9"])
+def test_valid_runs(run: str) -> None:
+    assert validate_run(run) == run
+    assert run_prefix(run) == f"swarm/{run}/"
+
+
+@pytest.mark.parametrize("run", ["", "a b", "a/b", "a*", "é", "run#1", None, 3])
+def test_invalid_runs_name_the_value(run: object) -> None:
+    with pytest.raises(ValueError, match=repr(run).replace("(", r"\(").replace("*", r"\*")):
+        validate_run(run)  # type: ignore[arg-type]
+
+
+def test_bad_run_rejected_by_bus(bus: MemoryBus) -> None:
+    with pytest.raises(ValueError, match="'a/b'"):
+        bus.transport("a/b")
+
+
+def test_strip_prefix() -> None:
+    assert strip_prefix("swarm/r/", "swarm/r/event/3") == "event/3"
+    assert strip_prefix("swarm/r/", "other/x") == "other/x"
+
+
+@pytest.mark.parametrize("expr", ["a", "a/b", "*", "**", "a/*", "a/**", "*/**", "a/*/*/**",
+                                  "@v/x", "a b/c", "a-b.c_d/1"])
+def test_valid_key_exprs(expr: str) -> None:
+    assert validate_key_expr(expr) == tuple(expr.split("/"))
+
+
+@pytest.mark.parametrize("expr", ["", "/a", "a/", "a//b", "a*", "a/*b", "a#", "a?b",
+                                  "a/$x", "a$*", "**/**", "a/**/*", "**/*/b"])
+def test_invalid_key_exprs(expr: str) -> None:
+    with pytest.raises(ValueError, match="invalid key expression"):
+        validate_key_expr(expr)
+
+
+@pytest.mark.parametrize("a, b, expected", [
+    ("event/3", "event/3", True),
+    ("event/3", "event/4", False),
+    ("event/*", "event/3", True),
+    ("event/*", "event/3/x", False),
+    ("event/**", "event", True),          # ** matches zero chunks
+    ("event/**", "event/3/x", True),
+    ("**", "a/b/c", True),
+    ("*/b", "a/*", True),
+    ("a/*/c", "*/b/*", True),
+    ("a/**/c", "a/c", True),
+    ("a/**/c", "a/x/y/c", True),
+    ("a/**/c", "a/x/y/d", False),
+    ("*", "a/b", False),
+    ("*", "@v", False),                  # verbatim chunks only match themselves
+    ("**", "@v/x", False),
+    ("@v/**", "@v", True),
+    ("a/**/@v", "a/@v", True),
+    ("a/**/@v", "a/x/@v", True),
+])
+def test_intersects_table(a: str, b: str, expected: bool) -> None:
+    assert key_expr_intersects(a, b) is expected
+    assert key_expr_intersects(b, a) is expected
+
+
+_CHUNKS = ["a", "b", "@v", "*", "**"]
+_WITNESS_CHUNKS = ["a", "b", "@v", "c"]
+
+
+def _concrete_match(expr: tuple[str, ...], key: tuple[str, ...]) -> bool:
+    """Reference matcher: does expression ``expr`` contain concrete ``key``?"""
+    if not expr:
+        return not key
+    head = expr[0]
+    if head == "**":
+        return _concrete_match(expr[1:], key) or (
+            bool(key) and not key[0].startswith("@") and _concrete_match(expr, key[1:]))
+    if not key:
+        return False
+    ok = head == key[0] or (head == "*" and not key[0].startswith("@"))
+    return ok and _concrete_match(expr[1:], key[1:])
+
+
+def _brute_intersects(a: str, b: str) -> bool:
+    """Reference: is there a concrete key of bounded length in both sets?"""
+    ca, cb = tuple(a.split("/")), tuple(b.split("/"))
+    for n in range(1, len(ca) + len(cb) + 1):
+        for key in itertools.product(_WITNESS_CHUNKS, repeat=n):
+            if _concrete_match(ca, key) and _concrete_match(cb, key):
+                return True
+    return False
+
+
+def _valid_exprs(max_len: int) -> list[str]:
+    out = []
+    for n in range(1, max_len + 1):
+        for chunks in itertools.product(_CHUNKS, repeat=n):
+            expr = "/".join(chunks)
+            try:
+                validate_key_expr(expr)
+            except ValueError:
+                continue
+            out.append(expr)
+    return out
+
+
+def test_intersects_matches_brute_force_exhaustively() -> None:
+    exprs = _valid_exprs(2)
+    for a, b in itertools.product(exprs, repeat=2):
+        assert key_expr_intersects(a, b) == _brute_intersects(a, b), (a, b)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.sampled_from(_CHUNKS), min_size=1, max_size=3),
+       st.lists(st.sampled_from(_CHUNKS), min_size=1, max_size=3))
+def test_intersects_matches_brute_force_random(ca: list[str], cb: list[str]) -> None:
+    a, b = "/".join(ca), "/".join(cb)
+    try:
+        validate_key_expr(a)
+        validate_key_expr(b)
+    except ValueError:
+        return
+    assert key_expr_intersects(a, b) == _brute_intersects(a, b)
+
+
+# --------------------------------------------------------------------------
+# pub/sub
+# --------------------------------------------------------------------------
+
+def test_pubsub_synchronous_with_relative_keys(bus: MemoryBus) -> None:
+    a, b = bus.transport("r"), bus.transport("r")
+    got: list[tuple[str, bytes]] = []
+    b.subscribe("event/*", lambda k, p: got.append((k, p)))
+    a.put("event/3", b"x")
+    assert got == [("event/3", b"x")]  # delivered before put returned
+    a.put("ready/3", b"y")
+    a.put("event/3/extra", b"z")
+    assert got == [("event/3", b"x")]
+
+
+def test_own_puts_are_heard(bus: MemoryBus) -> None:
+    a = bus.transport("r")
+    got: list[str] = []
+    a.subscribe("**", lambda k, p: got.append(k))
+    a.put("clock", b"")
+    assert got == ["clock"]
+
+
+def test_wildcards(bus: MemoryBus) -> None:
+    a = bus.transport("r")
+    star: list[str] = []
+    dstar: list[str] = []
+    a.subscribe("sense/*", lambda k, p: star.append(k))
+    a.subscribe("sense/**", lambda k, p: dstar.append(k))
+    for key in ["sense", "sense/1", "sense/1/x", "other/1"]:
+        a.put(key, b"")
+    assert star == ["sense/1"]
+    assert dstar == ["sense", "sense/1", "sense/1/x"]
+
+
+def test_delivery_order_is_declaration_order(bus: MemoryBus) -> None:
+    a = bus.transport("r")
+    got: list[str] = []
+    a.subscribe("k", lambda k, p: got.append("first"))
+    a.subscribe("*", lambda k, p: got.append("second"))
+    a.put("k", b"")
+    assert got == ["first", "second"]
+
+
+def test_payload_bytes_like_and_invalid_key(bus: MemoryBus) -> None:
+    a = bus.transport("r")
+    got: list[bytes] = []
+    a.subscribe("k", lambda k, p: got.append(p))
+    a.put("k", bytearray(b"ab"))
+    assert got == [b"ab"] and type(got[0]) is bytes
+    with pytest.raises(ValueError):
+        a.put("k/", b"")
+    with pytest.raises(ValueError):
+        a.subscribe("a//b", lambda k, p: None)
+
+
+def test_unsubscribe_and_handle_idempotent(bus: MemoryBus) -> None:
+    a = bus.transport("r")
+    got: list[str] = []
+    h = a.subscribe("k", lambda k, p: got.append(k))
+    a.put("k", b"")
+    h.close()
+    h.close()
+    a.put("k", b"")
+    assert got == ["k"]
+
+
+def test_put_inside_callback_is_queued_not_recursive(bus: MemoryBus) -> None:
+    """A put made in a callback is delivered after that callback returns, in
+    FIFO order; long ping-pong chains do not grow the stack."""
+    a, b = bus.transport("r"), bus.transport("r")
+    order: list[str] = []
+    n = [0]
+
+    def on_ping(k: str, p: bytes) -> None:
+        order.append("ping-start")
+        b.put("pong", p)
+        order.append("ping-end")
+
+    def on_pong(k: str, p: bytes) -> None:
+        order.append("pong")
+        n[0] += 1
+        if n[0] < 5000:
+            a.put("ping", p)
+
+    b.subscribe("ping", on_ping)
+    a.subscribe("pong", on_pong)
+    a.put("ping", b"")
+    assert n[0] == 5000
+    assert order[:4] == ["ping-start", "ping-end", "pong", "ping-start"]
+
+
+def test_subscriber_closed_by_earlier_callback_is_skipped(bus: MemoryBus) -> None:
+    a = bus.transport("r")
+    got: list[str] = []
+    handles = {}
+    handles["first"] = a.subscribe("k", lambda k, p: handles["second"].close())
+    handles["second"] = a.subscribe("k", lambda k, p: got.append(k))
+    a.put("k", b"")
+    assert got == []
+
+
+# --------------------------------------------------------------------------
+# queryable / get
+# --------------------------------------------------------------------------
+
+def test_get_calls_all_matching_queryables(bus: MemoryBus) -> None:
+    world, agent = bus.transport("r"), bus.transport("r")
+    seen: list[tuple[str, bytes]] = []
+
+    def sense(key: str, payload: bytes) -> bytes:
+        seen.append((key, payload))
+        return b"pose:" + key.encode()
+
+    world.queryable("sense/*", sense)
+    world.queryable("sense/**", lambda k, p: b"second")
+    world.queryable("other", lambda k, p: b"never")
+    assert agent.get("sense/3", b"q") == [b"pose:sense/3", b"second"]
+    assert seen == [("sense/3", b"q")]
+
+
+def test_get_none_reply_and_no_queryable(bus: MemoryBus) -> None:
+    a = bus.transport("r")
+    a.queryable("q", lambda k, p: None)
+    assert a.get("q") == []
+    assert a.get("nobody/home", timeout_s=5.0) == []  # returns at once
+
+
+def test_get_with_wildcard_key(bus: MemoryBus) -> None:
+    a = bus.transport("r")
+    a.queryable("sense/1", lambda k, p: b"1")
+    a.queryable("sense/2", lambda k, p: b"2")
+    assert sorted(a.get("sense/*")) == [b"1", b"2"]
+
+
+def test_raising_or_bad_handler_is_contained(bus: MemoryBus) -> None:
+    world, agent = bus.transport("r"), bus.transport("r")
+    world.queryable("q", lambda k, p: 1 / 0)
+    world.queryable("q", lambda k, p: "not bytes")  # type: ignore[return-value]
+    world.queryable("q", lambda k, p: bytearray(b"ok"))
+    assert agent.get("q") == [b"ok"]
+    assert world.callback_errors == 2
+    assert agent.callback_errors == 0
+
+
+def test_get_inside_callback(bus: MemoryBus) -> None:
+    world, agent = bus.transport("r"), bus.transport("r")
+    world.queryable("sense/1", lambda k, p: b"pose")
+    got: list[list[bytes]] = []
+    agent.subscribe("clock", lambda k, p: got.append(agent.get("sense/1")))
+    world.put("clock", b"")
+    assert got == [[b"pose"]]
+
+
+# --------------------------------------------------------------------------
+# liveliness
+# --------------------------------------------------------------------------
+
+def test_liveliness_appear_vanish(bus: MemoryBus) -> None:
+    world, agent = bus.transport("r"), bus.transport("r")
+    ev: list[tuple[str, bool]] = []
+    world.watch_liveliness("alive/*", lambda k, a: ev.append((k, a)))
+    tok = agent.liveliness_token("alive/3")
+    assert ev == [("alive/3", True)]
+    tok.close()
+    tok.close()
+    assert ev == [("alive/3", True), ("alive/3", False)]
+
+
+def test_liveliness_history(bus: MemoryBus) -> None:
+    world, a1, a2 = bus.transport("r"), bus.transport("r"), bus.transport("r")
+    a1.liveliness_token("alive/1")
+    a2.liveliness_token("alive/2")
+    a2.liveliness_token("other/2")
+    with_hist: list[tuple[str, bool]] = []
+    without: list[tuple[str, bool]] = []
+    world.watch_liveliness("alive/*", lambda k, a: with_hist.append((k, a)))
+    world.watch_liveliness("alive/*", lambda k, a: without.append((k, a)), history=False)
+    assert with_hist == [("alive/1", True), ("alive/2", True)]
+    assert without == []
+    a1.close()
+    assert with_hist[-1] == ("alive/1", False)
+    assert without == [("alive/1", False)]
+    assert bus.alive_keys("r") == ["alive/2", "other/2"]
+
+
+def test_liveliness_aggregated_per_key(bus: MemoryBus) -> None:
+    """As Zenoh reports it: a key is alive while at least one token is."""
+    world, old, new = bus.transport("r"), bus.transport("r"), bus.transport("r")
+    ev: list[tuple[str, bool]] = []
+    world.watch_liveliness("alive/*", lambda k, a: ev.append((k, a)))
+    old.liveliness_token("alive/1")
+    new.liveliness_token("alive/1")
+    assert ev == [("alive/1", True)]
+    bus.kill(old)
+    assert ev == [("alive/1", True)]
+    new.close()
+    assert ev == [("alive/1", True), ("alive/1", False)]
+
+
+def test_kill_simulates_crash(bus: MemoryBus) -> None:
+    world, agent = bus.transport("r"), bus.transport("r")
+    ev: list[tuple[str, bool]] = []
+    world.watch_liveliness("alive/*", lambda k, a: ev.append((k, a)))
+    heard_by_agent: list[str] = []
+    heard_by_world: list[str] = []
+    agent.subscribe("clock", lambda k, p: heard_by_agent.append(k))
+    world.subscribe("ready/*", lambda k, p: heard_by_world.append(k))
+    agent.queryable("q", lambda k, p: b"agent")
+    agent.liveliness_token("alive/7")
+    bus.kill(agent)
+    bus.kill(agent)  # idempotent
+    assert ev == [("alive/7", True), ("alive/7", False)]
+    world.put("clock", b"")
+    agent.put("ready/7", b"")          # a dead process sends nothing
+    assert heard_by_agent == [] and heard_by_world == []
+    assert world.get("q") == [] and agent.get("q") == []
+    assert agent.closed
+
+
+def test_watcher_of_a_killed_transport_hears_nothing(bus: MemoryBus) -> None:
+    a, b = bus.transport("r"), bus.transport("r")
+    ev: list[tuple[str, bool]] = []
+    a.watch_liveliness("alive/*", lambda k, al: ev.append((k, al)))
+    bus.kill(a)
+    b.liveliness_token("alive/1")
+    assert ev == []
+
+
+# --------------------------------------------------------------------------
+# isolation, closing, errors
+# --------------------------------------------------------------------------
+
+def test_runs_are_isolated(bus: MemoryBus) -> None:
+    a1, a2 = bus.transport("run-a"), bus.transport("run-a")
+    b1 = bus.transport("run-b")
+    got_a: list[str] = []
+    got_b: list[str] = []
+    lv_b: list[tuple[str, bool]] = []
+    a2.subscribe("**", lambda k, p: got_a.append(k))
+    b1.subscribe("**", lambda k, p: got_b.append(k))
+    b1.watch_liveliness("**", lambda k, al: lv_b.append((k, al)))
+    b1.queryable("**", lambda k, p: b"b")
+    a1.put("event/1", b"")
+    a1.liveliness_token("alive/1")
+    assert got_a == ["event/1"]
+    assert got_b == [] and lv_b == []
+    assert a1.get("sense/1") == []
+    assert b1.get("sense/1") == [b"b"]
+
+
+def test_close_is_idempotent_and_final(bus: MemoryBus) -> None:
+    world, agent = bus.transport("r"), bus.transport("r")
+    ev: list[tuple[str, bool]] = []
+    world.watch_liveliness("alive/*", lambda k, a: ev.append((k, a)))
+    own: list[tuple[str, bool]] = []
+    agent.watch_liveliness("alive/*", lambda k, a: own.append((k, a)))
+    agent.liveliness_token("alive/2")
+    agent.close()
+    agent.close()
+    assert ev == [("alive/2", True), ("alive/2", False)]
+    assert own == [("alive/2", True)]  # own watchers are undeclared first
+    agent.put("x", b"")                # no-op
+    assert agent.get("x") == []
+    with pytest.raises(RuntimeError):
+        agent.subscribe("x", lambda k, p: None)
+    with pytest.raises(RuntimeError):
+        agent.liveliness_token("alive/2")
+
+
+def test_raising_callbacks_are_contained_counted_logged_once(
+        bus: MemoryBus, caplog: pytest.LogCaptureFixture) -> None:
+    a, b = bus.transport("r"), bus.transport("r")
+    got: list[str] = []
+    b.subscribe("k/*", lambda k, p: 1 / 0)
+    b.subscribe("k/*", lambda k, p: got.append(k))
+    b.watch_liveliness("alive/*", lambda k, al: {}["missing"])
+    with caplog.at_level(logging.DEBUG, logger="swarm.transport.memory"):
+        for _ in range(3):
+            a.put("k/1", b"")
+        a.put("k/2", b"")
+        a.liveliness_token("alive/1")
+    assert got == ["k/1"] * 3 + ["k/2"]  # later callbacks still run
+    assert b.callback_errors == 5 and a.callback_errors == 0
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 3  # once per (kind, key): k/1, k/2, alive/1
+    assert all(r.exc_info for r in errors)
+
+
+def test_callback_guard_counts_base_exceptions() -> None:
+    g = CallbackGuard("t")
+
+    def boom() -> None:
+        raise KeyboardInterrupt
+
+    assert g.call("subscriber", "k", boom) is None
+    assert g.call("subscriber", "k", lambda: 5) == 5
+    assert g.errors == 1
+
+
+def test_thread_safety_smoke(bus: MemoryBus) -> None:
+    import threading
+    a, b = bus.transport("r"), bus.transport("r")
+    got: list[bytes] = []
+    lock = threading.Lock()
+
+    def on(k: str, p: bytes) -> None:
+        with lock:
+            got.append(p)
+
+    b.subscribe("k/*", on)
+
+    def spam(i: int) -> None:
+        for j in range(200):
+            a.put(f"k/{i}", b"%d" % j)
+
+    threads = [threading.Thread(target=spam, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert len(got) == 800
+
+
+# --------------------------------------------------------------------------
+# Zenoh backend pieces that need no session
+# --------------------------------------------------------------------------
+
+def test_config_entries_isolate_the_run() -> None:
+    entries = dict(build_config_entries("client", ["tcp/127.0.0.1:7447"], [],
+                                        open_timeout_s=2.5))
+    assert entries["mode"] == "client"
+    assert entries["scouting/multicast/enabled"] is False
+    assert entries["scouting/gossip/enabled"] is False
+    assert entries["listen/endpoints"] == []
+    assert entries["connect/endpoints"] == ["tcp/127.0.0.1:7447"]
+    assert entries["connect/timeout_ms"] == 2500
+    assert entries["connect/exit_on_failure"] is True
+    assert entries["timestamping/enabled"] is False
+
+
+def test_config_entries_router_auth_and_overrides() -> None:
+    entries = build_config_entries("router", [], ["tcp/127.0.0.1:0"], user="u", password="p",
+                                   extra_config={"transport/link/tx/lease": 3000,
+                                                 "timestamping/enabled": True})
+    d = dict(entries)
+    assert d["listen/endpoints"] == ["tcp/127.0.0.1:0"]
+    assert "connect/timeout_ms" not in d
+    assert d["transport/auth/usrpwd/user"] == "u"
+    assert d["transport/auth/usrpwd/password"] == "p"
+    assert d["transport/link/tx/lease"] == 3000
+    assert entries[-1] == ("timestamping/enabled", True)  # extras come last, override
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"mode": "server"}, "invalid zenoh mode"),
+    ({"mode": "client"}, "connect endpoint"),
+    ({"mode": "peer", "connect": ["127.0.0.1:7447"]}, "invalid zenoh endpoint"),
+    ({"mode": "peer", "user": "u"}, "together"),
+    ({"mode": "peer", "open_timeout_s": -1}, "open_timeout_s"),
+])
+def test_config_entries_reject(kwargs: dict, match: str) -> None:
+    args = {"mode": "peer", "connect": [], "listen": []}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        build_config_entries(**args)
+
+
+def test_runtime_env() -> None:
+    assert zenoh_runtime_env() == {"ZENOH_RUNTIME": ZENOH_RUNTIME}
+    assert zenoh_runtime_env("client") == {"ZENOH_RUNTIME": ZENOH_RUNTIME}
+    assert zenoh_runtime_env("router") == {}  # a compact router deadlocks (see module doc)
+    env: dict[str, str] = {}
+    assert apply_zenoh_runtime_env(env) is True
+    assert env == {"ZENOH_RUNTIME": ZENOH_RUNTIME}
+    assert apply_zenoh_runtime_env(env) is False
+
+
+def test_free_tcp_endpoint() -> None:
+    ep = free_tcp_endpoint()
+    assert ep.startswith("tcp/127.0.0.1:")
+    assert 0 < int(ep.rsplit(":", 1)[1]) < 65536
