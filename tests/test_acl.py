@@ -11,10 +11,18 @@ denied get just returns no replies.
 client logged in as agent-1, a ``guest`` with a valid password but no
 policy, and clients with no/wrong credentials.
 
-``test_every_acl_rule_is_needed`` (marked slow too, ≈60 s, runs only when
+``test_lockstep_through_secure_router_matches_plain`` (≈15 s): the real
+``swarm world`` and six ``swarm agent`` processes run under the ACL, bitwise
+as through a plain router.
+
+``test_every_acl_rule_is_needed`` (marked slow too, 2–4 min, runs only when
 ``-m`` names ``slow``): removes each (rule, message) pair of
-:func:`swarm.deploy.acl.acl_config` in turn and shows that some legitimate
-flow is lost — the ACL grants nothing it does not need.
+:func:`swarm.deploy.acl.acl_config` in turn and shows that exactly the
+legitimate flows it is stated to enable (:func:`_enabled_by`) stop, while
+all others go on — the ACL grants nothing it does not need.
+
+Role processes dump their threads' stacks on SIGUSR1 (faulthandler), for
+debugging a stalled party.
 """
 
 from __future__ import annotations
@@ -413,7 +421,10 @@ def _lockstep(tmp_path: Path, name: str, secure: bool, n: int = 6, ticks: int = 
     port = _free_port()
     out = tmp_path / name
     ep = f"tcp/127.0.0.1:{port}"
-    common = ["paper-complete", "--set", f"ticks={ticks}", "--run", RUN, "--connect", ep]
+    # a long phase timeout: on a loaded machine a timed-out agent would hold
+    # its last command and the runs would differ for reasons not under test
+    common = ["paper-complete", "--set", f"ticks={ticks}", "--set",
+              "emulator.phase_timeout_s=60", "--run", RUN, "--connect", ep]
     procs: list[Party] = []
     try:
         if secure:
@@ -424,11 +435,11 @@ def _lockstep(tmp_path: Path, name: str, secure: bool, n: int = 6, ticks: int = 
             _wait_port(port, r)
         cred = (lambda user: ["--credentials", str(credential_file(tmp_path, user))]) \
             if secure else (lambda user: [])
-        world = Party("world", [PY, "-m", "swarm.cli", "world", *common, "--out", str(out),
+        world = Party("world", [PY, "-m", "swarm.cli", "-v", "world", *common, "--out", str(out),
                                 "--no-recording", *cred("world")], procs)
         for i in range(n):
-            Party(f"agent-{i}", [PY, "-m", "swarm.cli", "agent", *common[:1], "--id", str(i),
-                                 *common[1:], *cred(f"agent-{i}")], procs)
+            Party(f"agent-{i}", [PY, "-m", "swarm.cli", "agent", *common, "--id", str(i),
+                                 *cred(f"agent-{i}")], procs)
         try:
             world.proc.wait(120)
         except subprocess.TimeoutExpired:
@@ -437,10 +448,38 @@ def _lockstep(tmp_path: Path, name: str, secure: bool, n: int = 6, ticks: int = 
         return out
     finally:
         _teardown(procs)
+        out.mkdir(parents=True, exist_ok=True)
+        for p in procs:  # kept beside the run, for a diverging run's post-mortem
+            (out / f"{p.name}.log").write_text("".join(p.stderr))
+
+
+def _agents_died(run_dir: Path) -> list:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    return [c for c in summary.get("agents", {}).get("state_changes", [])
+            if c.get("state") != "alive"]
+
+
+def _lockstep_settled(tmp_path: Path, name: str, secure: bool) -> Path:
+    """:func:`_lockstep`, run once more if the world saw agents die.
+
+    On a heavily loaded machine (load average 20-90 from concurrent work) a
+    run occasionally loses every agent at once — the world's and the agents'
+    liveliness vanish together ("the world vanished; exiting") — through a
+    plain router as well as the secure one (3 of ~25 runs, none with a quiet
+    machine).  That is the emulator's behaviour under load, not access
+    control, so it is retried once (with a warning) rather than compared."""
+    import warnings
+    out = _lockstep(tmp_path, name, secure=secure)
+    died = _agents_died(out)
+    if died:
+        warnings.warn(f"{name}: agents died mid-run ({died[:3]}…); retrying once")
+        out = _lockstep(tmp_path, name + "-retry", secure=secure)
+        assert not _agents_died(out), f"{name}: agents died again: {_agents_died(out)[:5]}"
+    return out
 
 
 @pytest.mark.multiprocess
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(400)
 def test_lockstep_through_secure_router_matches_plain(tmp_path):
     """The real world and agent processes run under the ACL, and the secure
     run is bitwise the run through a plain router."""
@@ -448,10 +487,13 @@ def test_lockstep_through_secure_router_matches_plain(tmp_path):
 
     from swarm.deploy.keys import write_keys
     write_keys(tmp_path, n_agents=6, run=RUN)
-    secure = _lockstep(tmp_path, "secure", secure=True)
-    plain = _lockstep(tmp_path, "plain", secure=False)
-    summary = json.loads((secure / "summary.json").read_text())
-    assert summary["complete"] is True and summary["N"] == 6
+    secure = _lockstep_settled(tmp_path, "secure", secure=True)
+    plain = _lockstep_settled(tmp_path, "plain", secure=False)
+    for run_dir in (secure, plain):
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["complete"] is True and summary["N"] == 6
+        timeouts = summary.get("agents", {}).get("timeouts", [])
+        assert not any(timeouts), f"{run_dir.name}: agents timed out {timeouts}"
     a, b = np.load(secure / "trajectory.npz"), np.load(plain / "trajectory.npz")
     assert a.files == b.files
     for k in a.files:
@@ -605,7 +647,7 @@ def _without(access: dict, rule_index: int, message: str) -> dict:
 @pytest.mark.timeout(300)
 def test_every_acl_rule_is_needed(tmp_path, request):
     if "slow" not in (request.config.option.markexpr or ""):
-        pytest.skip("ablation (~2 min) runs only when -m selects 'slow'")
+        pytest.skip("ablation (2-4 min) runs only when -m selects 'slow'")
     from swarm.deploy.acl import acl_config
     from swarm.deploy.keys import write_keys
 
