@@ -47,6 +47,7 @@ class AgentStats:
     events_applied: int = 0
     event_wait_timeouts: int = 0
     sense_failures: int = 0
+    sense_dropouts: int = 0
     periods_s: list = field(default_factory=list)
 
 
@@ -59,7 +60,8 @@ class Agent:
     """
 
     def __init__(self, sc, i: int, transport, *, arrival: ArrivalOracle | None = None,
-                 on_tick: Callable[[int], None] | None = None):
+                 on_tick: Callable[[int], None] | None = None,
+                 sense_lost: Callable[[int], bool] | None = None):
         if not 0 <= i < sc.n:
             raise ValueError(f"agent id {i} outside 0..{sc.n - 1} for scenario {sc.name}")
         self.sc = sc
@@ -69,6 +71,9 @@ class Agent:
         self.ctl = Controllers([i], [sc.neighbours[i]], [sc.desired_sq(i)], sc.dim, ControlParams.from_scenario(sc))
         self.arrival = arrival or (lambda j, s, k: k)
         self.on_tick = on_tick or (lambda k: None)
+        self.sense_lost = sense_lost or (lambda k: False)
+        self._dropout = False
+        self._theta = float(sc.initial_pose[i, 2]) if sc.unicycle else 0.0
         self.dec = msg.Decoder(f"agent {i}")
         self.stats = AgentStats()
         self.seq = 0
@@ -130,16 +135,22 @@ class Agent:
 
     # -- one tick ----------------------------------------------------------------
 
+    _sense_delay_max = 0
+    _sense_faulty = False      #: the plan has sense faults: an empty reply is a dropout, not a retry
+
     def _sense(self, k: int) -> tuple[np.ndarray, float, np.ndarray] | None:
         q = msg.encode("sense_q", i=self.i, k=k, nbrs=self.nbrs)
         deadline = time.monotonic() + self.sc.emulator["phase_timeout_s"]
         while time.monotonic() < deadline and not self._world_lost.is_set():
-            for reply in self.t.get(f"sense/{self.i}", q, timeout_s=max(0.05, deadline - time.monotonic())):
+            replies = self.t.get(f"sense/{self.i}", q, timeout_s=max(0.05, deadline - time.monotonic()))
+            if not replies and self._sense_faulty:
+                return None               # the fault layer has no reply for this tick: a dropout
+            for reply in replies:
                 m = self.dec.decode("sense", reply, f"sense/{self.i}", sender=self.i)
                 if m is not None and m["k"] > k:
                     return None           # this clock is stale (we were frozen): skip the tick
-                if m is None or m["k"] != k:
-                    continue
+                if m is None or m["k"] < k - self._sense_delay_max:
+                    continue              # (an older reply only comes from a sense-delay fault)
                 p = msg.floats(m["p"], self.sc.dim)
                 rows = m["r"]
                 if p is None or not isinstance(rows, list) or len(rows) != len(self.nbrs):
@@ -213,7 +224,15 @@ class Agent:
                     self._announced[j] = max(self._announced[j], seqs[j])
             self._first_seq_sync = False
         self._note_announced(seqs, k - 1)
-        sensed = self._sense(k)
+        self._dropout = False
+        sensed = None if self.sense_lost(k) else self._sense(k)
+        if sensed is None and self._sense_faulty:
+            # Sensing dropout (fault plan): no trigger test, no new input; hold the
+            # applied input and say so, so the round goes on.
+            self._dropout, self._fired, self._phase1_tick = True, False, k
+            self.stats.sense_dropouts += 1
+            self.t.put(f"ready/{self.i}", msg.encode("ready", i=self.i, k=k, triggered=False, seq=self.seq))
+            return True
         if sensed is None:
             return False
         p, theta, r = sensed
@@ -241,6 +260,9 @@ class Agent:
             self._note_announced(seqs, k)
             self._wait_events(k)
             self._apply_events(k)
+        if self._dropout:
+            self._send_held(k)
+            return
         out = self.ctl.update(np.array([self._fired]))
         u = out.u[0]
         cmd = si_to_unicycle(out.u, np.array([self._theta]), self.sc.robot.l_m)[0] if self.sc.unicycle else np.zeros(2)
@@ -251,6 +273,18 @@ class Agent:
             thr=float(test.threshold[0]) if np.isfinite(test.threshold[0]) else -1.0, lhs=float(test.lhs[0]),
             period_s=self._period, qps=self.ctl.qp_stats.solves, qpf=self.ctl.qp_stats.fallbacks,
             qpi=self.ctl.qp_stats.infeasible))
+        self.stats.ticks += 1
+
+    def _send_held(self, k: int) -> None:
+        """Command of a tick without a sense: the held input, no events."""
+        u = self.ctl.u[0]
+        cmd = si_to_unicycle(self.ctl.u, np.array([self._theta]), self.sc.robot.l_m)[0] if self.sc.unicycle \
+            else np.zeros(2)
+        st = self.ctl.qp_stats
+        self.t.put(f"cmd/{self.i}", msg.encode(
+            "cmd", i=self.i, k=k, u=u.tolist(), cmd=cmd.tolist(), tau1=False, tau2=False,
+            qp=bool((self.ctl.u != self.ctl.u_bar).any()), u_bar=self.ctl.u_bar[0].tolist(), e=0.0, thr=-1.0,
+            lhs=0.0, period_s=self._period, qps=st.solves, qpf=st.fallbacks, qpi=st.infeasible, dropout=True))
         self.stats.ticks += 1
 
     # -- loops --------------------------------------------------------------------
@@ -346,7 +380,8 @@ class Agent:
             "stats", i=self.i, faults=counters.to_dict() if counters is not None else {},
             agent={"ticks": st.ticks, "events_published": st.events_published,
                    "events_applied": st.events_applied, "event_wait_timeouts": st.event_wait_timeouts,
-                   "sense_failures": st.sense_failures, "periods": len(periods)},
+                   "sense_failures": st.sense_failures, "sense_dropouts": st.sense_dropouts,
+                   "periods": len(periods)},
             messages=self.dec.to_dict()))
 
     def close(self) -> None:

@@ -80,8 +80,9 @@ def world_main(scenario: str, sets: list[str], *, run: str, out: str, connect: l
     if plan.process:
         from swarm.injector import world_process_hook
         before_tick, frozen = world_process_hook(plan, t)
+    cmd_faults = faults_runtime.CmdFaults(plan, sc.n) if any(f.channel == "cmd" for f in plan.message) else None
     world = World(sc, t, out, mode=mode, logger=logger, sense_filter=hooks.sense_filter,
-                  extra_summary=hooks.summary, before_tick=before_tick, frozen=frozen)
+                  extra_summary=hooks.summary, before_tick=before_tick, frozen=frozen, cmd_faults=cmd_faults)
     complete = False
     code = EXIT_OK
     try:
@@ -153,7 +154,10 @@ def agent_main(scenario: str, sets: list[str], *, agent_id: int, run: str, conne
         print(f"agent {agent_id}: {exc}", file=sys.stderr)
         return EXIT_PEER
     wrapped, arrival, on_tick = faults_runtime.agent_transport(sc, plan, agent_id, t)
-    agent = Agent(sc, agent_id, wrapped, arrival=arrival, on_tick=on_tick)
+    agent = Agent(sc, agent_id, wrapped, arrival=arrival, on_tick=on_tick,
+                  sense_lost=faults_runtime.sense_lost_oracle(plan, agent_id))
+    agent._sense_delay_max = faults_runtime.sense_delay_max(plan)
+    agent._sense_faulty = any(f.channel == "sense" for f in plan.message)
     code = EXIT_OK
     try:
         agent.start(sc.emulator["start_timeout_s"])

@@ -62,6 +62,23 @@ def has_message_faults(plan: fl.FaultPlan) -> bool:
     return bool(plan.message or plan.partitions)
 
 
+def sense_lost_oracle(plan: fl.FaultPlan, i: int):
+    """``sense_lost(k)``: whether the plan drops agent i's sense at tick k (None without sense faults)."""
+    if not any(f.channel == "sense" for f in plan.message):
+        return None
+    return lambda k: fl.arrival_tick(plan, "sense", fl.WORLD, i, k, k) is None
+
+
+def sense_delay_max(plan: fl.FaultPlan) -> int:
+    """Largest sense delay [ticks] the plan can impose (how stale a reply may be)."""
+    out = 0
+    for f in plan.message:
+        if f.channel == "sense" and f.kind in ("delay", "reorder") and f.delay_ticks is not None:
+            d = f.delay_ticks
+            out = max(out, max(d) if isinstance(d, tuple) else int(d))
+    return out
+
+
 def agent_transport(sc, plan: fl.FaultPlan, i: int, inner, realtime: bool = False):
     """(transport, arrival oracle, tick hook) for agent ``i``."""
     if not has_message_faults(plan):
@@ -106,3 +123,37 @@ def world_hooks(sc, plan: fl.FaultPlan) -> WorldHooks:
         return {"fault_plan": fl.plan_to_dict(plan)}
 
     return WorldHooks(sense_filter=sense_filter if sensor else None, summary=summary)
+
+
+class CmdFaults:
+    """The cmd channel at the world: a command is applied from its arrival tick
+    on (the world holds the newest arrived one); a dropped one never is."""
+
+    def __init__(self, plan: fl.FaultPlan, n: int):
+        self.plan = plan
+        self.pending: dict[int, dict[int, dict]] = {i: {} for i in range(n)}   # agent -> sent tick -> msg
+        self.current: dict[int, dict] = {}
+        self.counts = {"received": 0, "dropped": 0, "delayed": 0, "delivered": 0}
+
+    def apply(self, k: int, cmds: dict[int, dict]) -> dict[int, dict]:
+        for i, m in cmds.items():
+            self.counts["received"] += 1
+            arr = fl.arrival_tick(self.plan, "cmd", i, fl.WORLD, m["k"], m["k"])
+            if arr is None:
+                self.counts["dropped"] += 1
+                continue
+            if arr > m["k"]:
+                self.counts["delayed"] += 1
+            self.pending[i][m["k"]] = dict(m, _arrival=arr)
+        out = {}
+        for i, box in self.pending.items():
+            due = [t for t, m in box.items() if m["_arrival"] <= k]
+            if due:
+                newest = max(due)
+                self.current[i] = box[newest]
+                self.counts["delivered"] += len(due)
+                for t in due:
+                    del box[t]
+            if i in self.current:
+                out[i] = self.current[i]
+        return out

@@ -209,3 +209,26 @@ def test_world_loss_ends_agents_cleanly(tmp_path):
     time.sleep(0.5)
     ps = subprocess.run(["ps", "-ww", "-eo", "pid,args"], capture_output=True, text=True).stdout
     assert [l for l in ps.splitlines() if run_name in l and "ps -eo" not in l] == []
+
+
+@pytest.mark.multiprocess
+@pytest.mark.parametrize("spec", ["drop sense 0.2", "delay sense 2", "drop cmd 0.2", "delay cmd 3"])
+def test_sense_and_cmd_faults_on_real_processes(tmp_path, spec):
+    code, out, s = launch("paper-complete", sets=["ticks=300"], fault_specs=[spec], out=str(tmp_path / "r"),
+                          run_name=f"sc-{abs(hash(spec)) % 10**6}-{os.getpid()}", no_recording=True, quiet=True)
+    assert code == 0 and s["complete"] and sum(s["agents"]["timeouts"]) == 0
+    assert s["min_distance"] >= 0.35 - 1e-3
+    if spec == "drop sense 0.2":
+        n = sum(r["agent"]["sense_dropouts"] for r in s["agent_reports"].values())
+        assert abs(n / (6 * 299) - 0.2) < 0.06           # tick 0 aside, ~20 % of senses lost
+    elif spec == "delay sense 2":
+        assert s["faults"]["sense"]["delayed"] > 0
+    else:
+        cw = s["faults"]["cmd_at_world"]
+        assert cw["received"] == 6 * 300
+        if spec.startswith("drop"):
+            assert abs(cw["dropped"] / cw["received"] - 0.2) < 0.06
+        else:
+            assert cw["delayed"] == cw["received"]
+    clean = reference.simulate(_load("paper-complete", ["ticks=300"]))
+    assert not np.array_equal(results.read_trajectory(out)["p"], clean["_arrays"]["p"])   # the fault acted

@@ -42,7 +42,8 @@ class World:
     def __init__(self, sc, transport, out_dir: str | Path, *, mode: str = "lockstep",
                  sense_filter: Callable | None = None, on_tick: Callable[[int], None] | None = None,
                  logger=None, extra_summary: Callable[[], dict] | None = None,
-                 before_tick: Callable | None = None, frozen: Callable[[int], set] | None = None):
+                 before_tick: Callable | None = None, frozen: Callable[[int], set] | None = None,
+                 cmd_faults=None):
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode = {mode!r}: must be lockstep or realtime")
         self.sc = sc
@@ -57,6 +58,7 @@ class World:
         self.logger = logger
         self.extra_summary = extra_summary
         self.before_tick = before_tick
+        self.cmd_faults = cmd_faults
         self.frozen = frozen
         self.dec = msg.Decoder("world")
         n = sc.n
@@ -240,14 +242,24 @@ class World:
         dim = 2 if sc.unicycle else sc.dim
         vec = np.zeros((n, dim))
         moving = np.zeros(n, dtype=bool)
+        applied = cmds
+        if self.cmd_faults is not None:
+            applied = self.cmd_faults.apply(k, cmds)     # what the plan lets through by now
+            for i, m in applied.items():
+                if i in cmds or self.alive[i]:
+                    vec[i] = m["cmd"] if sc.unicycle else m["u"]
+                    moving[i] = True
         for i, m in cmds.items():
-            vec[i] = m["cmd"] if sc.unicycle else m["u"]
-            moving[i] = True
+            if self.cmd_faults is None:
+                vec[i] = m["cmd"] if sc.unicycle else m["u"]
+                moving[i] = True
             thr = m["thr"]
             self.rec.control(k, [i], triggered=m["tau1"], cbf_event=m["tau2"], qp_active=m["qp"],
                              u_bar=np.array(m["u_bar"]), u=np.array(m["u"]), e_norm=m["e"],
                              threshold=np.inf if thr < 0 else thr, trigger_lhs=m["lhs"])
-        self.rec.a["alive"][k] = moving
+        reported = np.zeros(n, dtype=bool)
+        reported[list(cmds)] = True
+        self.rec.a["alive"][k] = reported
         return vec, moving
 
     def _step(self, k: int, vec: np.ndarray, moving: np.ndarray) -> None:
@@ -371,8 +383,10 @@ class World:
         self.rec.extra["agent_reports"] = {str(i): {"agent": r["agent"], "messages": r["messages"]}
                                            for i, r in sorted(reports.items())}
         self.rec.extra["messages"] = self.dec.to_dict()
+        if self.cmd_faults is not None:
+            self.rec.extra.setdefault("faults", {})["cmd_at_world"] = dict(self.cmd_faults.counts)
         self.rec.extra["agents"] = {"state_changes": self.state_log, "timeouts": self.timeouts.tolist(),
-                                    "alive_at_end": self.alive.tolist()}
+                                    "alive_at_end": self.rec.extra.get("alive_before_end", self.alive.tolist())}
         if self.extra_summary is not None:
             try:
                 self.rec.extra.update(self.extra_summary())
