@@ -20,6 +20,8 @@ const [width, height] = (sizeArg || '1600x1000').split('x').map(Number);
 const executablePath = process.env.CHROMIUM || '/usr/bin/chromium';
 const userDataDir = fs.mkdtempSync(path.join(os.tmpdir(), 'swarm-chromium-'));
 const report = { url, console: [], pageErrors: [], failedRequests: [], crashed: false };
+const t0 = Date.now();
+const since = () => Date.now() - t0;   // ms since launch, to tell when something happened
 
 const context = await chromium.launchPersistentContext(userDataDir, {
   executablePath,
@@ -33,10 +35,10 @@ const context = await chromium.launchPersistentContext(userDataDir, {
 });
 try {
   const page = context.pages()[0] || (await context.newPage());
-  page.on('console', (m) => report.console.push({ type: m.type(), text: m.text().slice(0, 500) }));
-  page.on('pageerror', (e) => report.pageErrors.push(String(e.message || e).slice(0, 500)));
+  page.on('console', (m) => report.console.push({ t: since(), type: m.type(), text: m.text().slice(0, 500) }));
+  page.on('pageerror', (e) => report.pageErrors.push(`${since()} ms: ${String(e.message || e).slice(0, 500)}`));
   page.on('crash', () => { report.crashed = true; });
-  page.on('requestfailed', (r) => report.failedRequests.push({ url: r.url(), error: (r.failure() || {}).errorText }));
+  page.on('requestfailed', (r) => report.failedRequests.push({ t: since(), url: r.url(), error: (r.failure() || {}).errorText }));
   await page.goto(url, { waitUntil: 'load', timeout: 60000 });
   await page.waitForSelector('canvas', { timeout: 60000 });
   await page.waitForTimeout(waitMs);
