@@ -44,7 +44,7 @@ def credentials(path: str | None) -> tuple[str | None, str | None]:
 def open_transport(run: str, *, connect: list[str] = (), listen: list[str] = (), router: bool = False,
                    creds: str | None = None, open_timeout_s: float = 10.0):
     from swarm.transport.zenoh_backend import ZenohTransport, apply_zenoh_runtime_env
-    if os.environ.get("SWARM_ZENOH_RUNTIME", "default") == "compact":
+    if os.environ.get("SWARM_ZENOH_RUNTIME", "default") == "compact" and not router:
         apply_zenoh_runtime_env()
     user, password = credentials(creds)
     mode = "router" if router else "client"

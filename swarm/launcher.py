@@ -114,11 +114,18 @@ def _exists(pid: int) -> bool:
         return False
 
 
-def child_env() -> dict[str, str]:
+def child_env(role: str = "client") -> dict[str, str]:
+    """Environment of a child process; ``role`` "router" for the world of a local run.
+
+    ``SWARM_ZENOH_RUNTIME=compact`` gives *clients* the one-thread Zenoh runtime
+    of DESIGN.md; a router never gets it (it deadlocks a router: its single
+    worker blocks forwarding into a queue only it drains).
+    """
     from swarm.transport.zenoh_backend import zenoh_runtime_env
     env = dict(os.environ)
+    env.pop("ZENOH_RUNTIME", None)
     if os.environ.get("SWARM_ZENOH_RUNTIME", "default") == "compact":
-        env.update(zenoh_runtime_env())
+        env.update(zenoh_runtime_env("router" if role == "router" else "client"))
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
     env.setdefault("OMP_NUM_THREADS", "1")
     env.setdefault("MKL_NUM_THREADS", "1")
@@ -253,7 +260,7 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
         signal.signal(signal.SIGTERM, on_int)
     injector = monitor = mon_transport = None
     try:
-        world = sup.start("world", world_argv, env)
+        world = sup.start("world", world_argv, child_env("client" if connect else "router"))
         time.sleep(0.05)
         host = sup.start("agents", host_argv, env, stdout=subprocess.PIPE)
 
