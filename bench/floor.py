@@ -10,8 +10,11 @@ where those wait, but compute nothing:
   it answers ``get`` on ``sense/<i>`` with a ``sense`` reply of the real size
   (own point, heading, one relative position per neighbour);
 * agent i (a client): on phase 1 ``get``s ``sense/<i>``, puts ``event/<i>``
-  when it "triggers" (a fixed fraction: at ticks with (k + i) % every == 0,
-  k ≥ 1, so 1/every of the agents fire each tick), then ``ready/<i>``; on
+  when it "triggers" — at the ticks given (``swarm bench`` replays the
+  reference simulator's trigger pattern of the same scenario, which the
+  lockstep emulator reproduces exactly, so the event count is the
+  emulator's), or at a fixed fraction (ticks with (k + i) % every == 0,
+  k ≥ 1: 1/every of the agents each tick) — then ``ready/<i>``; on
   phase 2 waits for the events of its neighbours that the clock announces,
   then puts ``cmd/<i>``;
 * the same keys under ``swarm/<run>/``, payloads built with
@@ -79,8 +82,18 @@ def _open(run: str, **kw):
     return t
 
 
-def _fires(i: int, k: int, every: int) -> bool:
+def _fires(i: int, k: int, every: int, pattern: "set[int] | None" = None) -> bool:
+    """Whether agent i puts an event at tick k: the replayed pattern, else every ``every``-th tick."""
+    if pattern is not None:
+        return k in pattern
     return every > 0 and k >= 1 and (k + i) % every == 0
+
+
+def read_pattern(path: str | None) -> "list[set[int]] | None":
+    """Trigger ticks per agent from a JSON file ``{"fires": [[k, ...], ...]}`` (see :func:`run_floor`)."""
+    if not path:
+        return None
+    return [set(int(k) for k in ks if int(k) >= 1) for ks in json.loads(Path(path).read_text())["fires"]]
 
 
 # --------------------------------------------------------------------------- world
@@ -224,7 +237,7 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
 
 
 def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str, every: int,
-               shapes=None) -> int:
+               shapes=None, fires: "set[int] | None" = None) -> int:
     """One floor agent; ``shapes`` (from :func:`_shapes`) is inherited from the host when forked."""
     import msgpack
     from swarm import messages as msg
@@ -282,7 +295,7 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
                 sense_q = msg.encode("sense_q", i=i, k=k, nbrs=nbrs)
                 for reply in t.get(f"sense/{i}", sense_q, timeout_s=timeout):
                     msgpack.unpackb(reply)
-                fired = _fires(i, k, every)
+                fired = _fires(i, k, every, fires)
                 if fired:
                     seq += 1
                     t.put(f"event/{i}", msg.encode("event", i=i, seq=seq, k=k))
@@ -310,7 +323,8 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
     return code
 
 
-def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: int) -> int:
+def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: int,
+              pattern: str | None = None) -> int:
     """Fork one process per agent, as :func:`swarm.emulate.agent_host_main` does (zenoh not imported)."""
     from swarm.emulate import _die_with_parent
     import msgpack  # noqa: F401
@@ -318,6 +332,9 @@ def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: 
     import swarm.transport.zenoh_backend  # noqa: F401  (zenoh itself only after the fork)
     shapes = _shapes(scenario, sets)     # loaded once, inherited by the children (as the emulator's host does)
     sc = shapes[0]
+    fires = read_pattern(pattern)
+    if fires is not None and len(fires) != sc.n:
+        raise ValueError(f"pattern {pattern}: {len(fires)} agents, scenario has {sc.n}")
     children: dict[int, int] = {}
     if os.environ.get("SWARM_FLOOR_GC_FREEZE") == "1":   # experiment knob: keep the heap shared after fork
         import gc
@@ -340,7 +357,8 @@ def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: 
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 signal.signal(signal.SIGINT, signal.SIG_DFL)
                 _die_with_parent()
-                code = agent_main(scenario, sets, i=i, run=run, connect=connect, every=every, shapes=shapes)
+                code = agent_main(scenario, sets, i=i, run=run, connect=connect, every=every, shapes=shapes,
+                                  fires=fires[i] if fires is not None else None)
             except BaseException as exc:
                 print(f"floor agent {i}: {exc!r}", file=sys.stderr)
             finally:
@@ -463,6 +481,7 @@ def _env_for(runtime: str | None, extra_env: dict[str, str] | None) -> dict[str,
 
 
 def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = EVERY_DEFAULT,
+              fires: "list[list[int]] | None" = None,
               runtime: str | None = None, pss: bool = True, timeout_s: float | None = None,
               extra_env: dict[str, str] | None = None) -> dict:
     """Launch the floor world and agent host, supervise them by PID, return the result.
@@ -473,7 +492,10 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
     stopped on return, error or Ctrl-C; the result lists ``pids`` and
     ``left_alive`` (must be empty).  ``extra_env``: more environment for both
     processes (experiments: ``MALLOC_ARENA_MAX``, ``SWARM_FLOOR_DIRECT=1``,
-    ``SWARM_FLOOR_GC_FREEZE=1``).
+    ``SWARM_FLOOR_GC_FREEZE=1``).  ``fires``: the ticks at which each agent
+    puts an event (e.g. the reference simulator's trigger pattern of the same
+    scenario, which the lockstep emulator reproduces exactly); None: every
+    ``every``-th tick.
     """
     from swarm.launcher import Supervisor, _exists
     from swarm.transport.zenoh_backend import free_tcp_endpoint
@@ -490,6 +512,13 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
         common += ["--set", s]
     tmp = tempfile.mkdtemp(prefix="swarm-floor-")
     out = Path(tmp) / "floor.json"
+    pattern = Path(tmp) / "pattern.json"
+    host_extra: list[str] = []
+    if fires is not None:
+        if len(fires) != sc.n:
+            raise ValueError(f"fires: {len(fires)} agents, scenario has {sc.n}")
+        pattern.write_text(json.dumps({"fires": [sorted(int(k) for k in ks) for ks in fires]}))
+        host_extra = ["--pattern", str(pattern)]
     py = [sys.executable, str(Path(__file__).resolve())]
     sup = Supervisor()
     sampler = None
@@ -500,7 +529,7 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
         world = sup.start("world", py + ["world"] + common + ["--listen", endpoint, "--ticks", str(ticks),
                                                              "--out", str(out)], env)
         time.sleep(0.05)
-        host = sup.start("agents", py + ["host"] + common + ["--connect", endpoint], host_env,
+        host = sup.start("agents", py + ["host"] + common + ["--connect", endpoint] + host_extra, host_env,
                          stdout=subprocess.PIPE)
 
         def read_pids():
@@ -531,6 +560,12 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
     if out.exists():
         res.update(json.loads(out.read_text()))
         out.unlink()
+    if fires is not None:
+        pattern.unlink(missing_ok=True)
+        res["events"] = "pattern"
+        res["event_fraction"] = sum(len([k for k in ks if 1 <= k < ticks]) for ks in fires) / (sc.n * ticks)
+    else:
+        res["events"] = f"every {every}"
     try:
         os.rmdir(tmp)
     except OSError:
@@ -540,6 +575,21 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
     if res.get("wall_s") and res.get("complete"):       # a stalled run has no rate
         res["ticks_per_s"] = res["ticks"] / res["wall_s"]
     return res
+
+
+def reference_fires(scenario: str, sets: list[str], ticks: int) -> list[list[int]]:
+    """Trigger ticks (k ≥ 1) per agent of the reference simulator on the same scenario."""
+    from swarm import reference
+    sc, _, _ = _shapes(scenario, list(sets) + [f"ticks={ticks}"])
+    trig = reference.simulate(sc, None, ticks=ticks)["_arrays"]["triggered"]
+    return fires_from_triggered(trig)
+
+
+def fires_from_triggered(trig) -> list[list[int]]:
+    """``triggered[k, i]`` (bool, ticks × agents) → per agent the ticks k ≥ 1 at which it triggers
+    (at tick 0 everyone triggers and nobody publishes: everyone knows)."""
+    n = trig.shape[1]
+    return [[int(k) for k in range(1, trig.shape[0]) if trig[k, i]] for i in range(n)]
 
 
 # --------------------------------------------------------------------------- CLI
@@ -561,18 +611,22 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--out", required=True)
         if name == "host":
             p.add_argument("--connect", required=True)
+            p.add_argument("--pattern", default=None, help="JSON {\"fires\": [[tick, ...] per agent]}")
         if name == "run":
             p.add_argument("--ticks", type=int, default=300)
             p.add_argument("--runtime", choices=["default", "compact", "compact-agents"], default=None)
+            p.add_argument("--reference-pattern", action="store_true",
+                           help="put events when the reference simulator's agents trigger (not every EVERY-th tick)")
             p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                            help="extra environment for the floor processes (experiments)")
     a = ap.parse_args(argv)
     if a.cmd == "world":
         return world_main(a.scenario, a.sets, run=a.run, listen=a.listen, ticks=a.ticks, out=a.out, every=a.every)
     if a.cmd == "host":
-        return host_main(a.scenario, a.sets, run=a.run, connect=a.connect, every=a.every)
+        return host_main(a.scenario, a.sets, run=a.run, connect=a.connect, every=a.every, pattern=a.pattern)
     env = dict(e.split("=", 1) for e in a.env)
-    res = run_floor(a.scenario, a.sets, ticks=a.ticks, every=a.every, runtime=a.runtime, extra_env=env)
+    fires = reference_fires(a.scenario, a.sets, a.ticks) if a.reference_pattern else None
+    res = run_floor(a.scenario, a.sets, ticks=a.ticks, every=a.every, runtime=a.runtime, extra_env=env, fires=fires)
     print(json.dumps(res, indent=2))
     return 0 if res.get("complete") and not res["left_alive"] else 1
 

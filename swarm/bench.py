@@ -156,9 +156,12 @@ def measure_reference(scenario: str, sets: list[str], ticks: int) -> dict:
     from swarm.emulate import load_scenario
     sc = load_scenario(scenario, sets + [f"ticks={ticks}"])
     s = reference.simulate(sc, None, ticks=ticks)
-    s.pop("_arrays", None)
-    return {"ticks": s["ticks"], "wall_s": s["wall_s"], "steps_per_s": s["ticks"] / s["wall_s"],
-            "tau1": s["tau1"], "trigger_fraction": s["tau1"] / max(1, s["ticks"])}
+    arrays = s.pop("_arrays", None) or {}
+    out = {"ticks": s["ticks"], "wall_s": s["wall_s"], "steps_per_s": s["ticks"] / s["wall_s"],
+           "tau1": s["tau1"], "trigger_fraction": s["tau1"] / max(1, s["ticks"])}
+    if "triggered" in arrays:
+        out["_fires"] = load_floor().fires_from_triggered(arrays["triggered"])
+    return out
 
 
 def measure_emulator(scenario: str, sets: list[str], ticks: int, n: int) -> dict:
@@ -208,9 +211,15 @@ def _best(runs: list[dict], key: str) -> dict:
     return best
 
 
-def measure_size(n: int, ticks: int, *, every: int, compact_floor: bool, repeat: int = 1, log=print) -> dict:
+def measure_size(n: int, ticks: int, *, every: int | None, compact_floor: bool, repeat: int = 1,
+                 log=print) -> dict:
     """All figures at size ``n``; with ``repeat`` > 1 the emulator and the floor alternate and the
-    best run of each is kept (every run's rate is listed under ``repeats``)."""
+    best run of each is kept (every run's rate is listed under ``repeats``).
+
+    The floor's agents put their events at the very ticks at which the
+    reference simulator's agents trigger (the lockstep emulator reproduces it
+    exactly, so the floor sends the same number of events), or, with
+    ``every``, at every ``every``-th tick."""
     floor = load_floor()
     scenario, sets = scenario_for(n)
     tsets = sets + [f"ticks={ticks}"]
@@ -222,16 +231,20 @@ def measure_size(n: int, ticks: int, *, every: int, compact_floor: bool, repeat:
         tag = f"[N={n}{f' {rep + 1}/{repeat}' if repeat > 1 else ''}]"
         log(f"{tag} reference simulator, {ticks} ticks …")
         refs.append(measure_reference(scenario, sets, ticks))
+        fires = refs[-1].pop("_fires", None)
+        if every is not None:
+            fires = None
+        fkw = {"fires": fires, "every": every or 5}
         log(f"{tag} emulator (lockstep, {ticks} ticks) …")
         emus.append(measure_emulator(scenario, sets, ticks, n))
         if emus[-1].get("exit_code") == 130:
             r.update(reference=_best(refs, "steps_per_s"), emulator=_best(emus, "ticks_per_s"), floor={})
             raise _Interrupted(r)
         log(f"{tag} bare-Zenoh floor ({ticks} ticks, runtime {_runtime()}) …")
-        floors.append(floor.run_floor(scenario, tsets, ticks=ticks, every=every, runtime=None))
+        floors.append(floor.run_floor(scenario, tsets, ticks=ticks, runtime=None, **fkw))
         for key, runs in variants.items():
             log(f"{tag} bare-Zenoh floor, runtime {FLOOR_VARIANTS[key]} …")
-            runs.append(floor.run_floor(scenario, tsets, ticks=ticks, every=every, runtime=FLOOR_VARIANTS[key]))
+            runs.append(floor.run_floor(scenario, tsets, ticks=ticks, runtime=FLOOR_VARIANTS[key], **fkw))
     r["reference"] = _best(refs, "steps_per_s")
     r["emulator"] = _best(emus, "ticks_per_s")
     pss = [e["pss_per_agent_mb"] for e in emus if e.get("pss_per_agent_mb")]
@@ -312,7 +325,7 @@ def table(rows: list[dict]) -> str:
 # --------------------------------------------------------------------------- entry point
 
 
-def bench(sizes: list[int], *, ticks: int | None = None, quick: bool = False, every: int = 5,
+def bench(sizes: list[int], *, ticks: int | None = None, quick: bool = False, every: int | None = None,
           compact_floor: bool = False, repeat: int = 1, out: str | Path | None = None, log=None) -> dict:
     """Run the benchmark; returns the JSON document (also written to ``out``)."""
     log = log or (lambda s: print(s, file=sys.stderr, flush=True))
@@ -325,7 +338,9 @@ def bench(sizes: list[int], *, ticks: int | None = None, quick: bool = False, ev
         "version": 1, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "quick": quick,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "eclipse_zenoh": zver, "zenoh_runtime": _runtime(), "loadavg_start": os.getloadavg()},
-        "source": source_info(), "floor_event_every": every, "repeat": repeat, "sizes": sizes, "results": {}, "figures": [], "complete": False,
+        "source": source_info(),
+        "floor_events": "reference trigger pattern" if every is None else f"every {every}th tick",
+        "repeat": repeat, "sizes": sizes, "results": {}, "figures": [], "complete": False,
     }
     t0 = time.monotonic()
     try:
@@ -370,6 +385,9 @@ def cmd_bench(args) -> int:
         print("error: --ticks must be >= 2", file=sys.stderr)
         return 2
     out = args.out or str(Path("runs") / "bench" / f"bench-{time.strftime('%Y%m%d-%H%M%S')}.json")
+    if args.every is not None and args.every < 1:
+        print("error: --every must be >= 1", file=sys.stderr)
+        return 2
     if args.repeat < 1:
         print("error: --repeat must be >= 1", file=sys.stderr)
         return 2
@@ -408,8 +426,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", default=None, metavar="FILE.json",
                    help="where to write the JSON (default runs/bench/bench-<time>.json)")
     p.add_argument("--quick", action="store_true", help=f"N = 6 only, {QUICK_TICKS} ticks (< 60 s)")
-    p.add_argument("--every", type=int, default=5,
-                   help="the floor's agents put an event every EVERY-th tick (default 5)")
+    p.add_argument("--every", type=int, default=None,
+                   help="the floor's agents put an event every EVERY-th tick (default: when the reference "
+                        "simulator's agents trigger, i.e. the emulator's own event count)")
     p.add_argument("--repeat", type=int, default=1,
                    help="run emulator and floor R times, alternating, and keep the best of each (default 1)")
     p.add_argument("--compact-floor", action="store_true",
