@@ -153,7 +153,7 @@ def agent_main(scenario: str, sets: list[str], *, agent_id: int, run: str, conne
     except ConnectionError as exc:
         print(f"agent {agent_id}: {exc}", file=sys.stderr)
         return EXIT_PEER
-    wrapped, arrival, on_tick = faults_runtime.agent_transport(sc, plan, agent_id, t)
+    wrapped, arrival, on_tick = faults_runtime.agent_transport(sc, plan, agent_id, t, realtime=(mode == "realtime"))
     agent = Agent(sc, agent_id, wrapped, arrival=arrival, on_tick=on_tick,
                   sense_lost=faults_runtime.sense_lost_oracle(plan, agent_id))
     agent._sense_delay_max = faults_runtime.sense_delay_max(plan)
