@@ -336,6 +336,13 @@ def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: 
     if fires is not None and len(fires) != sc.n:
         raise ValueError(f"pattern {pattern}: {len(fires)} agents, scenario has {sc.n}")
     children: dict[int, int] = {}
+    if os.environ.get("SWARM_FLOOR_PRELOAD_SO") == "1":  # experiment knob: map zenoh's .so (no import) pre-fork
+        import ctypes
+        import importlib.util
+        spec = importlib.util.find_spec("zenoh")          # locates the package without importing it
+        so = Path(spec.origin).with_name("zenoh.abi3.so") if spec and spec.origin else None
+        if so is not None and so.exists():
+            ctypes.CDLL(str(so))
     if os.environ.get("SWARM_FLOOR_GC_FREEZE") == "1":   # experiment knob: keep the heap shared after fork
         import gc
         gc.collect()
