@@ -176,10 +176,17 @@ class CbfQp:
         n = self.dim
         q = np.ascontiguousarray(-2.0 * u_bar, dtype=np.float64)
         # CSC values column by column: the rows' column c, then the box 1.
-        a_x = np.concatenate([np.r_[rows[:, c], 1.0] for c in range(n)]).astype(np.float64)
+        a_x = np.empty((n, self.deg + 1))
+        a_x[:, :self.deg] = rows.T
+        a_x[:, self.deg] = 1.0
+        a_x = a_x.ravel()
         inf = ext.OSQP_INFTY
-        lo = np.concatenate([np.full(self.deg, -inf), np.full(n, -self.u_max)])
-        hi = np.concatenate([np.minimum(bounds, inf), np.full(n, self.u_max)])
+        lo = np.empty(self.deg + n)
+        lo[:self.deg] = -inf
+        lo[self.deg:] = -self.u_max
+        hi = np.empty(self.deg + n)
+        hi[:self.deg] = np.minimum(bounds, inf)
+        hi[self.deg:] = self.u_max
         self.stats.solves += 1
         if self._solver is None:
             self._setup(q, a_x, lo, hi)
@@ -220,14 +227,36 @@ def _is_feasible(u: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
     return bool(np.all(a @ u - b <= FEAS_TOL * np.maximum(1.0, np.abs(b))))
 
 
+def _independent(rows: list[np.ndarray], a: np.ndarray, tol: float = 1e-9) -> bool:
+    """Whether row ``a`` is linearly independent of ``rows`` (Gram–Schmidt residual)."""
+    r = a.astype(float).copy()
+    for q in _orthonormal(rows):
+        r -= (q @ r) * q
+    return float(np.sqrt(r @ r)) > tol * max(1.0, float(np.sqrt(a @ a)))
+
+
+def _orthonormal(rows: list[np.ndarray]) -> list[np.ndarray]:
+    out: list[np.ndarray] = []
+    for a in rows:
+        r = a.astype(float).copy()
+        for q in out:
+            r -= (q @ r) * q
+        nrm = float(np.sqrt(r @ r))
+        if nrm > 0:
+            out.append(r / nrm)
+    return out
+
+
 def _project_on(u_bar: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """u = ū − Aᵀλ with A u = b (rows of A independent); None if singular."""
     if len(a) == 0:
         return u_bar.copy(), np.zeros(0)
-    g = a @ a.T
-    if np.linalg.matrix_rank(g) < len(a):
+    try:
+        lam = np.linalg.solve(a @ a.T, a @ u_bar - b)
+    except np.linalg.LinAlgError:
         return None
-    lam = np.linalg.solve(g, a @ u_bar - b)
+    if not np.all(np.isfinite(lam)):
+        return None
     return u_bar - a.T @ lam, lam
 
 
@@ -246,6 +275,9 @@ def exact_projection(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u_
     for size in range(0, n + 1):
         for idx in combinations(range(len(a)), size):
             sel = list(idx)
+            if size > 1 and not _independent([a[i] for i in sel[:-1]], a[sel[-1]]) \
+                    or len(_orthonormal([a[i] for i in sel])) < size:
+                continue
             res = _project_on(u_bar, a[sel], b[sel])
             if res is None:
                 continue
@@ -279,7 +311,7 @@ def refine_active_set(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u
     for i in order:
         if len(chosen) == n:
             break
-        if np.linalg.matrix_rank(a_full[chosen + [i]]) == len(chosen) + 1:
+        if _independent([a_full[c] for c in chosen], a_full[i]):
             chosen.append(i)
     res = _project_on(u_bar, a_full[chosen], b_full[chosen])
     if res is not None:

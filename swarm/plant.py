@@ -68,14 +68,28 @@ def single_integrator_step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarra
 
 
 def pairwise_min_distance(p: np.ndarray) -> float:
-    """Smallest distance between any two points (inf for fewer than two)."""
+    """Smallest distance between any two points (inf for fewer than two).
+
+    The closest pair is found from the Gram matrix (one matrix product), and its
+    distance is then computed directly, so the result is exact to rounding.
+    """
     n = len(p)
     if n < 2:
         return float("inf")
-    diff = p[None, :, :] - p[:, None, :]
-    d2 = (diff * diff).sum(axis=-1)
-    iu = np.triu_indices(n, k=1)
-    return float(np.sqrt(d2[iu].min()))
+    if n <= 16:
+        diff = p[None, :, :] - p[:, None, :]
+        d2 = (diff * diff).sum(axis=-1)
+        np.fill_diagonal(d2, np.inf)
+        return float(np.sqrt(d2.min()))
+    sq = (p * p).sum(axis=1)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (p @ p.T)
+    np.fill_diagonal(d2, np.inf)
+    # Rounding in the Gram form can misorder near-ties: check the few closest exactly.
+    flat = d2.ravel()
+    cand = np.argpartition(flat, min(8, flat.size - 1))[:8]
+    i, j = np.unravel_index(cand, d2.shape)
+    diff = p[i] - p[j]
+    return float(np.sqrt((diff * diff).sum(axis=1).min()))
 
 
 def boundary_violations(pose: np.ndarray, arena: tuple[tuple[float, float], ...] | None) -> np.ndarray:
