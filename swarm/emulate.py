@@ -187,7 +187,7 @@ def agent_main(scenario: str, sets: list[str], *, agent_id: int, run: str, conne
 
 def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str, connect: list[str],
                     mode: str = "lockstep", seed: int | None = None, faults_file: str | None = None,
-                    fault_specs: list[str] = ()) -> int:
+                    fault_specs: list[str] = (), creds_dir: str | None = None) -> int:
     """Fork one OS process per agent id from a process that has imported everything.
 
     Every child is a real process with its own PID and its own Zenoh session,
@@ -223,8 +223,9 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 signal.signal(signal.SIGINT, signal.SIG_DFL)
                 _die_with_parent()
+                creds = str(Path(creds_dir) / f"agent-{i}.json") if creds_dir else None
                 code = agent_main(scenario, sets, agent_id=i, run=run, connect=connect, mode=mode, seed=seed,
-                                  faults_file=faults_file, fault_specs=fault_specs, sc=sc)
+                                  faults_file=faults_file, fault_specs=fault_specs, sc=sc, creds=creds)
             except BaseException as exc:  # never return into the host's loop
                 print(f"agent {i}: {exc!r}", file=sys.stderr)
             finally:

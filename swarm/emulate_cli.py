@@ -38,7 +38,8 @@ def cmd_run(args) -> int:
     from swarm.launcher import run
     code, out, summary = run(args.scenario, sets=args.sets, mode=args.mode, out=args.out, seed=args.seed,
                              connect=args.connect, run_name=args.run, viewer=args.viewer, web=args.web,
-                             fault_specs=args.faults, faults_file=args.faults_file, no_recording=args.no_recording)
+                             fault_specs=args.faults, faults_file=args.faults_file, no_recording=args.no_recording,
+                             secure=args.secure)
     if summary is not None:
         print_summary(summary, out)
     else:
@@ -68,7 +69,8 @@ def cmd_agent(args) -> int:
 def cmd_agent_host(args) -> int:
     from swarm.emulate import agent_host_main
     return agent_host_main(args.scenario, args.sets, ids=_ids(args.ids), run=args.run, connect=args.connect,
-                           mode=args.mode, seed=args.seed, faults_file=args.faults_file, fault_specs=args.faults)
+                           mode=args.mode, seed=args.seed, faults_file=args.faults_file, fault_specs=args.faults,
+                           creds_dir=args.credentials_dir)
 
 
 def register(sub) -> None:
@@ -81,6 +83,8 @@ def register(sub) -> None:
     p.add_argument("--viewer", action="store_true", help="spawn the native Rerun viewer")
     p.add_argument("--web", action="store_true", help="serve the Rerun web viewer on 127.0.0.1 and print its URL")
     p.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
+    p.add_argument("--secure", action="store_true",
+                   help="per-process credentials (in RUN_DIR/keys) and a standalone router enforcing the ACL")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("world", help="start the world process by hand (containers, several hosts)")
@@ -108,4 +112,5 @@ def register(sub) -> None:
     p.add_argument("--ids", required=True)
     p.add_argument("--run", required=True)
     p.add_argument("--connect", action="append", required=True)
+    p.add_argument("--credentials-dir", default=None)
     p.set_defaults(func=cmd_agent_host)

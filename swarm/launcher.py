@@ -71,7 +71,7 @@ class Supervisor:
 
     def stop_all(self, grace_s: float = 5.0) -> None:
         """World first (it writes results), then agents, then anything left, by PID."""
-        order = ["world"] + [n for n in self.procs if n != "world"]
+        order = ["world"] + [n for n in self.procs if n not in ("world", "router")] + ["router"]
         for name in order:
             self.signal(name, signal.SIGTERM)
             p = self.procs.get(name)
@@ -138,13 +138,13 @@ def default_run_name(scenario_name: str) -> str:
     return f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
 
 
-def _open_monitor(run_name: str, endpoint: str):
+def _open_monitor(run_name: str, endpoint: str, creds: str | None = None):
     """The launcher's own Zenoh client (opened once the world's router listens)."""
     from swarm.emulate import open_transport
     deadline = time.monotonic() + 30
     while True:
         try:
-            return open_transport(run_name, connect=[endpoint], open_timeout_s=5.0)
+            return open_transport(run_name, connect=[endpoint], open_timeout_s=5.0, creds=creds)
         except ConnectionError:
             if time.monotonic() > deadline:
                 raise
@@ -212,11 +212,16 @@ def _start_injector(plan, sup: Supervisor, t, agent_argv: list[str], env):
 def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "lockstep",
         out: str | None = None, seed: int | None = None, connect: str | None = None, run_name: str | None = None,
         viewer: bool = False, web: bool = False, fault_specs: list[str] = (), faults_file: str | None = None,
-        no_recording: bool = False, quiet: bool = False) -> tuple[int, Path, dict | None]:
+        no_recording: bool = False, quiet: bool = False, secure: bool = False) -> tuple[int, Path, dict | None]:
     """Launch a whole emulated run; returns (exit code, run directory, summary or None)."""
     sc = load_scenario(scenario, list(sets), seed)
     from swarm.faults_runtime import load_plan
     plan = load_plan(sc, faults_file, fault_specs)  # fail fast on a bad plan, before any process starts
+    if secure and plan.process:
+        raise ValueError("--secure with process faults is not supported: the launcher's fault injector "
+                         "has no place in the access-control list")
+    if secure and connect:
+        raise ValueError("--secure starts its own router; it cannot be combined with --connect")
     run_name = run_name or default_run_name(scenario)
     out_dir = Path(out) if out else Path("runs") / run_name
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -233,7 +238,14 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
         common += ["--faults", faults_file]
     py = [sys.executable, "-m", "swarm.cli"]
     world_argv = py + ["world"] + common + ["--out", str(out_dir)]
-    world_argv += ["--connect", endpoint] if connect else ["--listen", endpoint]
+    keys_dir = None
+    if secure:
+        from swarm.deploy.keys import write_keys
+        keys_dir = out_dir / "keys"
+        write_keys(keys_dir, sc.n, run=run_name, overwrite=True)
+        world_argv += ["--connect", endpoint, "--credentials", str(keys_dir / "world.json")]
+    else:
+        world_argv += ["--connect", endpoint] if connect else ["--listen", endpoint]
     if viewer:
         world_argv.append("--viewer")
     if web:
@@ -241,6 +253,8 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
     if no_recording:
         world_argv.append("--no-recording")
     host_argv = py + ["_agent-host"] + common + ["--ids", f"0-{sc.n - 1}", "--connect", endpoint]
+    if keys_dir is not None:
+        host_argv += ["--credentials-dir", str(keys_dir)]
     env = child_env()
     sup = Supervisor()
     code = EXIT_OK
@@ -260,7 +274,10 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
         signal.signal(signal.SIGTERM, on_int)
     injector = monitor = mon_transport = None
     try:
-        world = sup.start("world", world_argv, child_env("client" if connect else "router"))
+        if keys_dir is not None:
+            sup.start("router", py + ["router", "--listen", endpoint, "--secure-dir", str(keys_dir / "router")],
+                      child_env("router"))
+        world = sup.start("world", world_argv, child_env("client" if (connect or secure) else "router"))
         time.sleep(0.05)
         host = sup.start("agents", host_argv, env, stdout=subprocess.PIPE)
 
@@ -271,7 +288,8 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
                     sup.agent_pids[int(parts[1])] = int(parts[2])
         reader = threading.Thread(target=read_pids, daemon=True)
         reader.start()
-        mon_transport = _open_monitor(run_name, endpoint)
+        mon_transport = _open_monitor(run_name, endpoint,
+                                      str(keys_dir / "viewer.json") if keys_dir is not None else None)
         monitor = StateMonitor(mon_transport, sc)
         if plan.process:
             injector = _start_injector(plan, sup, mon_transport, py + ["agent"] + common + ["--connect", endpoint],

@@ -250,3 +250,16 @@ def test_realtime_mode_reports_rate_and_jitter(tmp_path):
     arr = results.read_trajectory(out)
     assert arr["triggered"].any()
     assert np.linalg.norm(arr["p"][-1] - arr["p"][0]) > 0   # the robots moved
+
+
+@pytest.mark.multiprocess
+def test_secure_run_equals_plain(tmp_path):
+    """--secure: per-process credentials, a standalone router with the ACL; same result."""
+    run_name = f"sec-{os.getpid()}"
+    code, out, s = launch("paper-complete", sets=["ticks=300"], out=str(tmp_path / "run"), run_name=run_name,
+                          no_recording=True, quiet=True, secure=True)
+    assert code == 0 and s["complete"]
+    ref_s, ref_a = _ref("paper-complete", ["ticks=300"])
+    assert_equivalent(ref_s, ref_a, s, results.read_trajectory(out))
+    assert (out / "keys" / "router" / "users.txt").stat().st_mode & 0o077 == 0
+    assert _no_leftovers(run_name) == []
