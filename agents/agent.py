@@ -48,6 +48,7 @@ class AgentStats:
     event_wait_timeouts: int = 0
     sense_failures: int = 0
     sense_dropouts: int = 0
+    out_of_range: int = 0
     periods_s: list = field(default_factory=list)
 
 
@@ -74,6 +75,7 @@ class Agent:
         self.sense_lost = sense_lost or (lambda k: False)
         self._dropout = False
         self._theta = float(sc.initial_pose[i, 2]) if sc.unicycle else 0.0
+        self._last_r: dict[int, list[float]] = {}     # slot -> last seen r_ij (range limits)
         self.dec = msg.Decoder(f"agent {i}")
         self.stats = AgentStats()
         self.seq = 0
@@ -156,10 +158,20 @@ class Agent:
                 if p is None or not isinstance(rows, list) or len(rows) != len(self.nbrs):
                     self.dec._reject(f"sense/{self.i}", "shape")
                     continue
-                r = [msg.floats(row, self.sc.dim) for row in rows]
-                if any(x is None for x in r):
+                r = [None if row is None else msg.floats(row, self.sc.dim) for row in rows]
+                if any(x is None and row is not None for x, row in zip(r, rows)):
                     self.dec._reject(f"sense/{self.i}", "shape")
                     continue
+                # A neighbour out of sensing range (a null row): keep its last seen relative
+                # position; never seen yet, the tick is a dropout.
+                for s_, x in enumerate(r):
+                    if x is None:
+                        self.stats.out_of_range += 1
+                        if s_ not in self._last_r:
+                            return None
+                        r[s_] = self._last_r[s_]
+                    else:
+                        self._last_r[s_] = x
                 return (np.array(p), float(m["theta"]),
                         np.array(r, dtype=float).reshape(len(self.nbrs), self.sc.dim))
         self.stats.sense_failures += 1
@@ -381,6 +393,7 @@ class Agent:
             agent={"ticks": st.ticks, "events_published": st.events_published,
                    "events_applied": st.events_applied, "event_wait_timeouts": st.event_wait_timeouts,
                    "sense_failures": st.sense_failures, "sense_dropouts": st.sense_dropouts,
+                   "out_of_range": st.out_of_range,
                    "periods": len(periods)},
             messages=self.dec.to_dict()))
 

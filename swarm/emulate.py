@@ -157,7 +157,8 @@ def agent_main(scenario: str, sets: list[str], *, agent_id: int, run: str, conne
     agent = Agent(sc, agent_id, wrapped, arrival=arrival, on_tick=on_tick,
                   sense_lost=faults_runtime.sense_lost_oracle(plan, agent_id))
     agent._sense_delay_max = faults_runtime.sense_delay_max(plan)
-    agent._sense_faulty = any(f.channel == "sense" for f in plan.message)
+    agent._sense_faulty = any(f.channel == "sense" for f in plan.message) or any(
+        f.kind == "range" for f in plan.sensor)
     code = EXIT_OK
     try:
         agent.start(sc.emulator["start_timeout_s"])

@@ -111,11 +111,12 @@ def world_hooks(sc, plan: fl.FaultPlan) -> WorldHooks:
     sensor = bool(plan.sensor)
 
     def sense_filter(i, k, p_i, theta, r, nbrs):
-        # Range limits (``range R``) are not applied yet: an out-of-range
-        # neighbour needs a "not seen" encoding in the sense reply (issue 4).
+        # Range limit: neighbours beyond R are reported as not seen (null rows);
+        # the agent keeps their last seen relative position.
+        seen = fl.range_mask(plan, i, k, r)
         p_i = p_i + fl.sense_noise(plan, i, k, p_i.shape, kind="noise_odom")
         r = r + fl.sense_noise(plan, i, k, r.shape, kind="noise_rel")
-        return p_i, theta, r
+        return p_i, theta, r, seen
 
     def summary() -> dict[str, Any]:
         if plan.is_empty:

@@ -232,3 +232,21 @@ def test_sense_and_cmd_faults_on_real_processes(tmp_path, spec):
             assert cw["delayed"] == cw["received"]
     clean = reference.simulate(_load("paper-complete", ["ticks=300"]))
     assert not np.array_equal(results.read_trajectory(out)["p"], clean["_arrays"]["p"])   # the fault acted
+
+
+@pytest.mark.multiprocess
+def test_sensor_noise_and_range_limit_on_real_processes(tmp_path):
+    outs = {}
+    for tag, scen, spec in (("noise", "paper-complete", "noise rel 0.01"), ("range", "paper-cycle", "range 0.95")):
+        code, out, s = launch(scen, sets=["ticks=300"], fault_specs=[spec], out=str(tmp_path / tag),
+                              run_name=f"sn-{tag}-{os.getpid()}", no_recording=True, quiet=True)
+        assert code == 0 and s["complete"] and sum(s["agents"]["timeouts"]) == 0
+        outs[tag] = (s, results.read_trajectory(out))
+    s, traj = outs["noise"]
+    clean = reference.simulate(_load("paper-complete", ["ticks=300"]))["_arrays"]
+    assert not np.array_equal(traj["p"], clean["p"])          # the noise acted …
+    assert np.abs(traj["p"] - clean["p"]).max() < 0.2           # … and stayed a perturbation
+    s, traj = outs["range"]
+    # cycle neighbours start 0.9 m apart (seen), the far pair later leaves the 0.95 m range
+    assert sum(r["agent"]["out_of_range"] for r in s["agent_reports"].values()) > 0
+    assert sum(r["agent"]["sense_dropouts"] for r in s["agent_reports"].values()) == 0

@@ -100,9 +100,12 @@ class World:
         r = p[idx] - p[i]
         pi = p[i]
         th = float(theta[i])
+        rows = None
         if self.sense_filter is not None:
-            pi, th, r = self.sense_filter(i, k, pi, th, r, idx)
-        return msg.encode("sense", i=i, k=k, p=pi.tolist(), theta=th, r=r.tolist())
+            pi, th, r, seen = self.sense_filter(i, k, pi, th, r, idx)
+            if seen is not None and not seen.all():
+                rows = [row.tolist() if ok else None for row, ok in zip(r, seen)]   # null: not seen
+        return msg.encode("sense", i=i, k=k, p=pi.tolist(), theta=th, r=r.tolist() if rows is None else rows)
 
     def _on_ready(self, key: str, payload: bytes) -> None:
         i = msg.sender_of(key, "ready/")
