@@ -118,6 +118,9 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
     p = [[0.123456789 * (i + 1) + 0.1 * d for d in range(dim)] for i in range(n)]
     r = [[[0.987654321 * (j - i) + 0.01 * d for d in range(dim)] for j in nbrs[i]] for i in range(n)]
     pose = [0.5 + 0.001 * x for x in range(n * pose_dim)]
+    # Fail loudly here (not inside a callback) if the message schemas changed.
+    msg.encode("sense", i=0, k=0, p=p[0], theta=0.25, r=r[0])
+    msg.encode("state", k=0, t=0.0, n=n, pose=pose)
 
     def on_sense(key: str, payload: bytes):
         i = msg.sender_of(key, "sense/")
@@ -631,6 +634,9 @@ def main(argv: list[str] | None = None) -> int:
         return world_main(a.scenario, a.sets, run=a.run, listen=a.listen, ticks=a.ticks, out=a.out, every=a.every)
     if a.cmd == "host":
         return host_main(a.scenario, a.sets, run=a.run, connect=a.connect, every=a.every, pattern=a.pattern)
+    def term(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, term)
     env = dict(e.split("=", 1) for e in a.env)
     fires = reference_fires(a.scenario, a.sets, a.ticks) if a.reference_pattern else None
     res = run_floor(a.scenario, a.sets, ticks=a.ticks, every=a.every, runtime=a.runtime, extra_env=env, fires=fires)

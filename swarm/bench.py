@@ -30,6 +30,7 @@ import json
 import math
 import os
 import platform
+import signal
 import sys
 import tempfile
 import time
@@ -143,6 +144,21 @@ def source_info() -> dict:
         return {"commit": None, "modified": []}
 
 
+def _on_term(signum, frame):  # pragma: no cover - signal path
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def _arm_sigterm() -> None:
+    """SIGTERM stops the bench like Ctrl-C (``launcher.run`` resets SIGTERM to the default on return)."""
+    if threading_main():
+        signal.signal(signal.SIGTERM, _on_term)
+
+
+def threading_main() -> bool:
+    import threading
+    return threading.current_thread() is threading.main_thread()
+
+
 def _exists(pid: int) -> bool:
     from swarm.launcher import _exists as ex
     return ex(pid)
@@ -229,6 +245,7 @@ def measure_size(n: int, ticks: int, *, every: int | None, compact_floor: bool, 
     variants = {k: [] for k in FLOOR_VARIANTS} if compact_floor and _runtime() != "compact" else {}
     for rep in range(repeat):
         tag = f"[N={n}{f' {rep + 1}/{repeat}' if repeat > 1 else ''}]"
+        _arm_sigterm()
         log(f"{tag} reference simulator, {ticks} ticks …")
         refs.append(measure_reference(scenario, sets, ticks))
         fires = refs[-1].pop("_fires", None)
@@ -240,8 +257,13 @@ def measure_size(n: int, ticks: int, *, every: int | None, compact_floor: bool, 
         if emus[-1].get("exit_code") == 130:
             r.update(reference=_best(refs, "steps_per_s"), emulator=_best(emus, "ticks_per_s"), floor={})
             raise _Interrupted(r)
+        _arm_sigterm()
         log(f"{tag} bare-Zenoh floor ({ticks} ticks, runtime {_runtime()}) …")
-        floors.append(floor.run_floor(scenario, tsets, ticks=ticks, runtime=None, **fkw))
+        try:
+            floors.append(floor.run_floor(scenario, tsets, ticks=ticks, runtime=None, **fkw))
+        except KeyboardInterrupt:
+            r.update(reference=_best(refs, "steps_per_s"), emulator=_best(emus, "ticks_per_s"), floor={})
+            raise _Interrupted(r) from None
         for key, runs in variants.items():
             log(f"{tag} bare-Zenoh floor, runtime {FLOOR_VARIANTS[key]} …")
             runs.append(floor.run_floor(scenario, tsets, ticks=ticks, runtime=FLOOR_VARIANTS[key], **fkw))
@@ -343,10 +365,17 @@ def bench(sizes: list[int], *, ticks: int | None = None, quick: bool = False, ev
         "repeat": repeat, "sizes": sizes, "results": {}, "figures": [], "complete": False,
     }
     t0 = time.monotonic()
+    old_term = signal.getsignal(signal.SIGTERM) if threading_main() else None
     try:
         for n in sizes:
-            doc["results"][str(n)] = measure_size(n, ticks_for(n, ticks, quick), every=every,
-                                                  compact_floor=compact_floor, repeat=repeat, log=log)
+            try:
+                doc["results"][str(n)] = measure_size(n, ticks_for(n, ticks, quick), every=every,
+                                                      compact_floor=compact_floor, repeat=repeat, log=log)
+            except (KeyboardInterrupt, _Interrupted):
+                raise
+            except Exception as exc:           # one size failing does not lose the others
+                log(f"[N={n}] failed: {exc!r}")
+                doc["results"][str(n)] = {"n": n, "error": repr(exc), "emulator": {}, "floor": {}, "reference": {}}
             doc["figures"] = figures(doc["results"])
         doc["complete"] = True
     except _Interrupted as exc:
@@ -355,6 +384,8 @@ def bench(sizes: list[int], *, ticks: int | None = None, quick: bool = False, ev
     except KeyboardInterrupt:
         doc["interrupted"] = True
     finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
         doc["figures"] = figures(doc["results"])
         doc["wall_s"] = time.monotonic() - t0
         doc["machine"]["loadavg_end"] = os.getloadavg()
