@@ -44,6 +44,7 @@ import argparse
 import json
 import os
 import queue
+import shutil
 import signal
 import subprocess
 import sys
@@ -567,19 +568,17 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
         sup.stop_all()
         res["pids"] = sup.all_pids()
         res["left_alive"] = [p for p in sup.all_pids() if _exists(p)]
-    if out.exists():
-        res.update(json.loads(out.read_text()))
-        out.unlink()
+        try:
+            if out.exists():
+                res.update(json.loads(out.read_text()))
+        except ValueError:
+            pass
+        shutil.rmtree(tmp, ignore_errors=True)
     if fires is not None:
-        pattern.unlink(missing_ok=True)
         res["events"] = "pattern"
         res["event_fraction"] = sum(len([k for k in ks if 1 <= k < ticks]) for ks in fires) / (sc.n * ticks)
     else:
         res["events"] = f"every {every}"
-    try:
-        os.rmdir(tmp)
-    except OSError:
-        pass
     if sampler is not None:
         res.update(sampler.result())
     if res.get("wall_s") and res.get("complete"):       # a stalled run has no rate

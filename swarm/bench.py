@@ -30,6 +30,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import signal
 import sys
 import tempfile
@@ -188,16 +189,17 @@ def measure_emulator(scenario: str, sets: list[str], ticks: int, n: int) -> dict
     tmp = tempfile.mkdtemp(prefix="swarm-bench-")
     res: dict[str, Any] = {"runtime": _runtime()}
     sampler.start()
+    launch = {}
     try:
         code, out, s = run(scenario, sets=sets + [f"ticks={ticks}"], out=tmp, no_recording=True, quiet=True)
     finally:
         sampler.stop()
+        try:
+            launch = json.loads((Path(tmp) / "launch.json").read_text())
+        except (OSError, ValueError):
+            pass
+        shutil.rmtree(tmp, ignore_errors=True)
     res["exit_code"] = code
-    launch = {}
-    try:
-        launch = json.loads((Path(tmp) / "launch.json").read_text())
-    except (OSError, ValueError):
-        pass
     pids = set(launch.get("pids", [])) | finder.seen
     res["left_alive"] = sorted(p for p in pids if _exists(p))
     if s is not None:
@@ -207,15 +209,6 @@ def measure_emulator(scenario: str, sets: list[str], ticks: int, n: int) -> dict
         if s["wall_s"] and s["ticks"]:
             res["ticks_per_s"] = s["ticks"] / s["wall_s"]
     res.update(sampler.result())
-    for name in ("summary.json", "launch.json", "trajectory.npz", "recording.rrd"):
-        try:
-            (Path(tmp) / name).unlink()
-        except OSError:
-            pass
-    try:
-        os.rmdir(tmp)
-    except OSError:
-        pass
     return res
 
 
