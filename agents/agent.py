@@ -79,7 +79,7 @@ class Agent:
         self.dec = msg.Decoder(f"agent {i}")
         self.stats = AgentStats()
         self.seq = 0
-        self._clock: "queue.Queue[dict | None]" = queue.Queue()
+        self._clock: "queue.SimpleQueue[dict | None]" = queue.SimpleQueue()
         self._cond = threading.Condition()
         self._inbox: dict[int, dict[int, int]] = {j: {} for j in self.nbrs}   # j -> seq -> tick
         self._received: dict[int, set[int]] = {j: set() for j in self.nbrs}  # every seq ever received
@@ -179,13 +179,14 @@ class Agent:
 
     def _note_announced(self, seqs: list, k: int) -> None:
         """Record events the clock announces (sender j, seq s, sent at tick k)."""
-        for j in self.nbrs:
-            s = seqs[j] if j < len(seqs) and isinstance(seqs[j], int) else 0
-            for new in range(self._announced[j] + 1, s + 1):
-                with self._cond:
+        with self._cond:
+            for j in self.nbrs:
+                s = seqs[j] if j < len(seqs) and isinstance(seqs[j], int) else 0
+                for new in range(self._announced[j] + 1, s + 1):
                     if new not in self._received[j]:
                         self._pending[(j, new)] = k
-            self._announced[j] = max(self._announced[j], s)
+                if s > self._announced[j]:
+                    self._announced[j] = s
 
     def _wait_events(self, k: int) -> None:
         """Wait (bounded) for the announced events due by tick k."""

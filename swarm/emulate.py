@@ -42,9 +42,14 @@ def credentials(path: str | None) -> tuple[str | None, str | None]:
 
 
 def open_transport(run: str, *, connect: list[str] = (), listen: list[str] = (), router: bool = False,
-                   creds: str | None = None, open_timeout_s: float = 10.0):
+                   creds: str | None = None, open_timeout_s: float = 10.0, role: str | None = None):
+    """Open this process's Zenoh session (``role``: "agent", "client" or "router";
+    the compact runtime is applied per :func:`swarm.launcher.runtime_policy`
+    unless ``ZENOH_RUNTIME`` is already set)."""
+    from swarm.launcher import wants_compact
     from swarm.transport.zenoh_backend import ZenohTransport, apply_zenoh_runtime_env
-    if os.environ.get("SWARM_ZENOH_RUNTIME", "default") == "compact" and not router:
+    role = role or ("router" if router else "client")
+    if wants_compact(role):
         apply_zenoh_runtime_env()
     user, password = credentials(creds)
     mode = "router" if router else "client"
@@ -149,7 +154,8 @@ def agent_main(scenario: str, sets: list[str], *, agent_id: int, run: str, conne
     from swarm import faults_runtime
     plan = faults_runtime.load_plan(sc, faults_file, fault_specs)
     try:
-        t = open_transport(run, connect=connect, creds=creds, open_timeout_s=sc.emulator["start_timeout_s"])
+        t = open_transport(run, connect=connect, creds=creds, open_timeout_s=sc.emulator["start_timeout_s"],
+                           role="agent")
     except ConnectionError as exc:
         print(f"agent {agent_id}: {exc}", file=sys.stderr)
         return EXIT_PEER

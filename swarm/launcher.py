@@ -114,18 +114,30 @@ def _exists(pid: int) -> bool:
         return False
 
 
-def child_env(role: str = "client") -> dict[str, str]:
-    """Environment of a child process; ``role`` "router" for the world of a local run.
+def runtime_policy() -> str:
+    """``SWARM_ZENOH_RUNTIME``: "agents" (default: the compact one-thread Zenoh
+    runtime for agent processes only), "compact" (for every client) or "default"
+    (Zenoh's default everywhere).  A router never gets the compact runtime: it
+    deadlocks one (measured; docs/architecture.md)."""
+    policy = os.environ.get("SWARM_ZENOH_RUNTIME", "agents")
+    if policy not in ("agents", "compact", "default"):
+        raise ValueError(f"SWARM_ZENOH_RUNTIME = {policy!r}: expected agents, compact or default")
+    return policy
 
-    ``SWARM_ZENOH_RUNTIME=compact`` gives *clients* the one-thread Zenoh runtime
-    of DESIGN.md; a router never gets it (it deadlocks a router: its single
-    worker blocks forwarding into a queue only it drains).
-    """
+
+def wants_compact(role: str) -> bool:
+    policy = runtime_policy()
+    return role != "router" and (policy == "compact" or (policy == "agents" and role == "agent"))
+
+
+def child_env(role: str = "agent") -> dict[str, str]:
+    """Environment of a child process of ``role`` "agent", "client" (a world or
+    monitor connecting to a router) or "router" (the world of a local run)."""
     from swarm.transport.zenoh_backend import zenoh_runtime_env
     env = dict(os.environ)
     env.pop("ZENOH_RUNTIME", None)
-    if os.environ.get("SWARM_ZENOH_RUNTIME", "default") == "compact":
-        env.update(zenoh_runtime_env("router" if role == "router" else "client"))
+    if wants_compact(role):
+        env.update(zenoh_runtime_env("client"))
     env.setdefault("OPENBLAS_NUM_THREADS", "1")
     env.setdefault("OMP_NUM_THREADS", "1")
     env.setdefault("MKL_NUM_THREADS", "1")
@@ -255,7 +267,7 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
     host_argv = py + ["_agent-host"] + common + ["--ids", f"0-{sc.n - 1}", "--connect", endpoint]
     if keys_dir is not None:
         host_argv += ["--credentials-dir", str(keys_dir)]
-    env = child_env()
+    env = child_env("agent")
     sup = Supervisor()
     code = EXIT_OK
     meta = {"run": run_name, "endpoint": endpoint, "scenario": scenario, "sets": list(sets), "mode": mode,

@@ -67,6 +67,8 @@ class World:
         self.ever_alive = np.zeros(n, dtype=bool)
         self.incarnations = np.zeros(n, dtype=np.int64)   # how often each token appeared
         self._finishing = False
+        self._waiting: dict | None = None      # the box _wait is waiting on
+        self._awaited: set[int] = set()        # agents still awaited for it
         self.seqs = [0] * n
         self.k = 0
         self._phase = 0
@@ -117,7 +119,7 @@ class World:
                 self.seqs[i] = m["seq"]
             if m["k"] == self.k:
                 self._ready[i] = m
-                self._lock.notify_all()
+                self._arrived(self._ready, i)
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
         i = msg.sender_of(key, "cmd/")
@@ -142,7 +144,7 @@ class World:
                     self._periods.append(p)
             elif m["k"] == self.k:
                 self._cmds[i] = m
-                self._lock.notify_all()
+                self._arrived(self._cmds, i)
 
     def _note_state(self, k: int, i: int, state: str, only_after: str | None = None) -> None:
         with self._lock:
@@ -177,6 +179,8 @@ class World:
             if was != alive and not self._finishing:
                 self.state_log.append({"tick": self.k, "agent": i, "state": state})
                 log.info("agent %d is %s at tick %d", i, state, self.k)
+            if not alive:
+                self._awaited.discard(i)
             self._lock.notify_all()
 
     # -- set-up ----------------------------------------------------------------
@@ -210,24 +214,35 @@ class World:
             seqs = list(self.seqs)
         self.t.put("clock", msg.encode("clock", k=k, t=k * self.sc.dt, phase=phase, seqs=seqs, end=end))
 
+    def _arrived(self, box: dict, i: int) -> None:
+        """(lock held) agent i's message for ``box`` is in; wake the waiter only
+        when the last awaited one arrives (not once per message)."""
+        if self._waiting is box and i in self._awaited:
+            self._awaited.discard(i)
+            if not self._awaited:
+                self._lock.notify_all()
+
     def _wait(self, box: dict, expect: np.ndarray, timeout_s: float) -> np.ndarray:
         """Wait until ``box`` holds an entry for every expected agent that is still alive."""
         deadline = time.monotonic() + timeout_s
         with self._lock:
-            while True:
-                need = expect & self.alive
+            self._waiting = box
+            self._awaited = {int(i) for i in np.flatnonzero(expect & self.alive) if int(i) not in box}
+            try:
+                while self._awaited:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        late = sorted(self._awaited)
+                        self.timeouts[late] += 1
+                        log.warning("tick %d: agents %s timed out", self.k, late[:10])
+                        break
+                    self._lock.wait(left)
                 have = np.zeros(self.sc.n, dtype=bool)
-                for i in box:
-                    have[i] = True
-                if not (need & ~have).any():
-                    return have
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    late = np.flatnonzero(need & ~have)
-                    self.timeouts[late] += 1
-                    log.warning("tick %d: agents %s timed out", self.k, late.tolist()[:10])
-                    return have
-                self._lock.wait(left)
+                have[list(box)] = True
+                return have
+            finally:
+                self._waiting = None
+                self._awaited = set()
 
     def _snapshot(self, k: int) -> None:
         p = self.phys.points()
@@ -245,21 +260,20 @@ class World:
         dim = 2 if sc.unicycle else sc.dim
         vec = np.zeros((n, dim))
         moving = np.zeros(n, dtype=bool)
-        applied = cmds
-        if self.cmd_faults is not None:
-            applied = self.cmd_faults.apply(k, cmds)     # what the plan lets through by now
-            for i, m in applied.items():
-                if i in cmds or self.alive[i]:
-                    vec[i] = m["cmd"] if sc.unicycle else m["u"]
-                    moving[i] = True
-        for i, m in cmds.items():
-            if self.cmd_faults is None:
+        applied = self.cmd_faults.apply(k, cmds) if self.cmd_faults is not None else cmds
+        for i, m in applied.items():
+            if i in cmds or self.alive[i]:
                 vec[i] = m["cmd"] if sc.unicycle else m["u"]
                 moving[i] = True
-            thr = m["thr"]
-            self.rec.control(k, [i], triggered=m["tau1"], cbf_event=m["tau2"], qp_active=m["qp"],
-                             u_bar=np.array(m["u_bar"]), u=np.array(m["u"]), e_norm=m["e"],
-                             threshold=np.inf if thr < 0 else thr, trigger_lhs=m["lhs"])
+        if cmds:
+            rows = list(cmds)
+            ms = [cmds[i] for i in rows]
+            thr = np.array([m["thr"] for m in ms], dtype=float)
+            self.rec.control(
+                k, rows, triggered=[m["tau1"] for m in ms], cbf_event=[m["tau2"] for m in ms],
+                qp_active=[m["qp"] for m in ms], u_bar=np.array([m["u_bar"] for m in ms]),
+                u=np.array([m["u"] for m in ms]), e_norm=[m["e"] for m in ms],
+                threshold=np.where(thr < 0, np.inf, thr), trigger_lhs=[m["lhs"] for m in ms])
         reported = np.zeros(n, dtype=bool)
         reported[list(cmds)] = True
         self.rec.a["alive"][k] = reported
