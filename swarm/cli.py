@@ -79,6 +79,20 @@ def print_summary(s: dict, out: Path | None = None) -> None:
                      f"p50 {rt.get('agent_jitter_ms_p50', float('nan')):.2f} ms, p99 {rt.get('agent_jitter_ms_p99', float('nan')):.2f} ms")
     if "messages" in s and s["messages"].get("rejected"):
         lines.append(f"  rejected messages: {s['messages']['rejected']}")
+    faults = s.get("faults") or {}
+    for ch in ("event", "sense", "cmd"):
+        c = faults.get(ch)
+        if c and any(c.get(k) for k in ("dropped", "delayed", "duplicated", "reordered", "rejected")):
+            lines.append(f"  faults on {ch}: " + ", ".join(f"{k} {c[k]}" for k in
+                         ("received", "delivered", "dropped", "delayed", "duplicated", "reordered", "rejected")
+                         if k in c))
+    if faults.get("cmd_at_world"):
+        c = faults["cmd_at_world"]
+        lines.append("  faults on cmd (at the world): " + ", ".join(f"{k} {v}" for k, v in c.items()))
+    changes = [c for c in (s.get("agents") or {}).get("state_changes", []) if c.get("tick", 0) > 0]
+    if changes:
+        lines.append("  agent states: " + ", ".join(f"{c['agent']} {c['state']} at {c['tick']}" for c in changes[:12])
+                     + (" …" if len(changes) > 12 else ""))
     if out is not None:
         lines.append(f"  written to {out}")
     print("\n".join(lines))
