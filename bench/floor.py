@@ -472,14 +472,16 @@ class PssSampler(threading.Thread):
 # --------------------------------------------------------------------------- launcher
 
 
-def _env_for(runtime: str | None, extra_env: dict[str, str] | None) -> dict[str, str]:
-    """The launcher's child environment (:func:`swarm.launcher.child_env`) for ``runtime``."""
+def _env_for(runtime: str | None, extra_env: dict[str, str] | None, role: str = "agent") -> dict[str, str]:
+    """The launcher's child environment (:func:`swarm.launcher.child_env`) for
+    ``runtime`` and ``role`` ("router" for the world, "agent" for the host), so
+    the floor's processes get exactly what the emulator's get."""
     from swarm.launcher import child_env
     saved = os.environ.get("SWARM_ZENOH_RUNTIME")
     try:
         if runtime is not None:
             os.environ["SWARM_ZENOH_RUNTIME"] = runtime
-        env = child_env()
+        env = child_env(role)
         if runtime == "default":
             env.pop("ZENOH_RUNTIME", None)
         env.update(extra_env or {})
@@ -513,9 +515,9 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
     sets = list(sets)
     sc, _, _ = _shapes(scenario, sets)
     if runtime == "compact-agents":        # experiment: the router (world) keeps the default runtime
-        env, host_env = _env_for("default", extra_env), _env_for("compact", extra_env)
+        env, host_env = _env_for("default", extra_env, "router"), _env_for("compact", extra_env, "agent")
     else:
-        env = host_env = _env_for(runtime, extra_env)
+        env, host_env = _env_for(runtime, extra_env, "router"), _env_for(runtime, extra_env, "agent")
     endpoint = free_tcp_endpoint("127.0.0.1")
     run = f"floor-{os.getpid()}-{time.monotonic_ns() % 10**9}"
     common = [scenario, "--run", run, "--every", str(every)]

@@ -100,7 +100,7 @@ def ticks_for(n: int, override: int | None, quick: bool) -> int:
 
 
 def _runtime() -> str:
-    return os.environ.get("SWARM_ZENOH_RUNTIME", "default")
+    return os.environ.get("SWARM_ZENOH_RUNTIME", "agents")
 
 
 class _AgentFinder:

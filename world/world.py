@@ -244,7 +244,8 @@ class World:
                 self._waiting = None
                 self._awaited = set()
 
-    def _snapshot(self, k: int) -> None:
+    def _snapshot(self, k: int, record: bool = True) -> None:
+        """Open tick k: the state the sensing queryable answers from (and record it)."""
         p = self.phys.points()
         with self._lock:
             self.k = k
@@ -253,6 +254,11 @@ class World:
             self._ready = {}
             if self.mode == "lockstep":
                 self._cmds = {}
+        if record:
+            self._record_state(k)
+
+    def _record_state(self, k: int) -> None:
+        p = self._p
         self.rec.state(k, self.phys.pose, p, self.phys.formation_error(p))
 
     def _record_cmds(self, k: int, cmds: dict[int, dict]) -> np.ndarray:
@@ -279,10 +285,15 @@ class World:
         self.rec.a["alive"][k] = reported
         return vec, moving
 
-    def _step(self, k: int, vec: np.ndarray, moving: np.ndarray) -> None:
+    def _step(self, k: int, vec: np.ndarray, moving: np.ndarray, post: bool = True) -> None:
         applied = self.phys.step(vec, moving)
         if self.sc.unicycle:
             self.rec.a["cmd"][k] = applied
+        if post:
+            self._post(k)
+
+    def _post(self, k: int) -> None:
+        """Publish the state after tick k's step and log tick k to the viewer."""
         self._put_state(k)
         if self.logger is not None:
             try:
@@ -308,8 +319,9 @@ class World:
         K = self.sc.ticks if ticks is None else ticks
         timeout = self.sc.emulator["phase_timeout_s"]
         one_phase = self.sc.event_latency >= 1
+        pending = None       # a tick whose state publication and viewer logging are still to do
         for k in range(K):
-            self._snapshot(k)
+            self._snapshot(k, record=False)
             self.on_tick(k)
             if self.before_tick is not None:
                 self.before_tick(k, self)          # process faults of this tick (kill, freeze, restart)
@@ -324,6 +336,12 @@ class World:
                     elif self.alive[i]:
                         self._note_state(k, i, "alive", only_after="frozen")
             self._clock(k, 1)
+            # While the agents sense and test their triggers, the world records
+            # tick k and publishes the previous tick (off the critical path).
+            self._record_state(k)
+            if pending is not None:
+                self._post(pending)
+                pending = None
             if one_phase:
                 # Readies carry the event seqs the next clock announces: wait for them too
                 # (ready and cmd arrive on different subscriber threads, in either order).
@@ -336,7 +354,10 @@ class World:
             with self._lock:
                 cmds = dict(self._cmds)
             vec, moving = self._record_cmds(k, cmds)
-            self._step(k, vec, moving)
+            self._step(k, vec, moving, post=False)
+            pending = k
+        if pending is not None:
+            self._post(pending)
 
     # -- realtime -----------------------------------------------------------------
 
