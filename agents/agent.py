@@ -153,29 +153,42 @@ class Agent:
                     return None           # this clock is stale (we were frozen): skip the tick
                 if m is None or m["k"] < k - self._sense_delay_max:
                     continue              # (an older reply only comes from a sense-delay fault)
-                p = msg.floats(m["p"], self.sc.dim)
-                rows = m["r"]
-                if p is None or not isinstance(rows, list) or len(rows) != len(self.nbrs):
-                    self.dec._reject(f"sense/{self.i}", "shape")
+                parsed = self._parse_sense(m)
+                if parsed is None:
+                    if self._unseen:
+                        return None       # a neighbour never seen yet (range limit): a dropout
                     continue
-                r = [None if row is None else msg.floats(row, self.sc.dim) for row in rows]
-                if any(x is None and row is not None for x, row in zip(r, rows)):
-                    self.dec._reject(f"sense/{self.i}", "shape")
-                    continue
-                # A neighbour out of sensing range (a null row): keep its last seen relative
-                # position; never seen yet, the tick is a dropout.
-                for s_, x in enumerate(r):
-                    if x is None:
-                        self.stats.out_of_range += 1
-                        if s_ not in self._last_r:
-                            return None
-                        r[s_] = self._last_r[s_]
-                    else:
-                        self._last_r[s_] = x
-                return (np.array(p), float(m["theta"]),
-                        np.array(r, dtype=float).reshape(len(self.nbrs), self.sc.dim))
+                return parsed
         self.stats.sense_failures += 1
         return None
+
+    _unseen = False
+
+    def _parse_sense(self, m: dict) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """(p_i, θ_i, r) from a decoded sense reply; None (counted) if malformed,
+        or if a neighbour out of range has never been seen (``_unseen``)."""
+        self._unseen = False
+        p = msg.floats(m["p"], self.sc.dim)
+        rows = m["r"]
+        if p is None or not isinstance(rows, list) or len(rows) != len(self.nbrs):
+            self.dec._reject(f"sense/{self.i}", "shape")
+            return None
+        r = [None if row is None else msg.floats(row, self.sc.dim) for row in rows]
+        if any(x is None and row is not None for x, row in zip(r, rows)):
+            self.dec._reject(f"sense/{self.i}", "shape")
+            return None
+        # A neighbour out of sensing range (a null row): keep its last seen relative
+        # position; never seen yet, the tick is a dropout.
+        for s_, x in enumerate(r):
+            if x is None:
+                self.stats.out_of_range += 1
+                if s_ not in self._last_r:
+                    self._unseen = True
+                    return None
+                r[s_] = self._last_r[s_]
+            else:
+                self._last_r[s_] = x
+        return np.array(p), float(m["theta"]), np.array(r, dtype=float).reshape(len(self.nbrs), self.sc.dim)
 
     def _note_announced(self, seqs: list, k: int) -> None:
         """Record events the clock announces (sender j, seq s, sent at tick k)."""
@@ -225,6 +238,13 @@ class Agent:
             if self.ctl.apply_events(0, j, s, t):
                 self.stats.events_applied += 1
 
+    def _publish_event(self, fired: bool, k: int) -> None:
+        """A trigger after the first tick is an event {i, seq, k} for the neighbours."""
+        if fired and self.ctl.started:
+            self.seq += 1
+            self.t.put(f"event/{self.i}", msg.encode("event", i=self.i, seq=self.seq, k=k))
+            self.stats.events_published += 1
+
     def phase1(self, k: int, seqs: list) -> bool:
         """Sense, test the trigger, publish event and ready.  Returns False if sensing failed."""
         self.on_tick(k)
@@ -256,10 +276,7 @@ class Agent:
             self._apply_events(k)
         test = self.ctl.trigger()
         fired = bool(test.triggered[0])
-        if fired and self.ctl.started:
-            self.seq += 1
-            self.t.put(f"event/{self.i}", msg.encode("event", i=self.i, seq=self.seq, k=k))
-            self.stats.events_published += 1
+        self._publish_event(fired, k)
         self.t.put(f"ready/{self.i}", msg.encode("ready", i=self.i, k=k, triggered=fired, seq=self.seq))
         self._fired, self._test, self._phase1_tick = fired, test, k
         return True
@@ -356,10 +373,7 @@ class Agent:
                     self._apply_events(k)
                     test = self.ctl.trigger()
                     fired = bool(test.triggered[0])
-                    if fired and self.ctl.started:
-                        self.seq += 1
-                        self.t.put(f"event/{self.i}", msg.encode("event", i=self.i, seq=self.seq, k=k))
-                        self.stats.events_published += 1
+                    self._publish_event(fired, k)
                     self._fired, self._test, self._phase1_tick = fired, test, k
                     self.phase2(k, [])
             nxt += dt
@@ -371,16 +385,13 @@ class Agent:
         raise WorldLost(f"agent {self.i}: the world vanished; exiting")
 
     def _sense_realtime(self):
+        """Realtime: the latest sense, whatever the world's tick: (k, p, θ, r) or None."""
         q = msg.encode("sense_q", i=self.i, k=-1, nbrs=self.nbrs)
         for reply in self.t.get(f"sense/{self.i}", q, timeout_s=max(0.05, 2 * self.sc.dt)):
             m = self.dec.decode("sense", reply, f"sense/{self.i}", sender=self.i)
-            if m is None:
-                continue
-            p = msg.floats(m["p"], self.sc.dim)
-            r = [msg.floats(row, self.sc.dim) for row in m["r"]] if isinstance(m["r"], list) else None
-            if p is None or r is None or len(r) != len(self.nbrs) or any(x is None for x in r):
-                continue
-            return m["k"], np.array(p), float(m["theta"]), np.array(r, dtype=float).reshape(len(self.nbrs), self.sc.dim)
+            parsed = self._parse_sense(m) if m is not None else None
+            if parsed is not None:
+                return (m["k"],) + parsed
         self.stats.sense_failures += 1
         return None
 
