@@ -64,11 +64,14 @@ def encode(kind: str, **fields: Any) -> bytes:
 
 
 def _valid_field(value: Any, types: tuple[type, ...]) -> bool:
+    # msgpack decodes to exact builtin types, so exact type tests suffice (and
+    # exclude bool from int without a second test).
+    t = type(value)
     if types is _INT:
-        return isinstance(value, int) and not isinstance(value, bool)
+        return t is int
     if types is _NUM:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    return isinstance(value, types)
+        return t is float or t is int
+    return t in types
 
 
 class Decoder:
