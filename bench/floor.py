@@ -330,7 +330,7 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
 def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: int,
               pattern: str | None = None) -> int:
     """Fork one process per agent, as :func:`swarm.emulate.agent_host_main` does (zenoh not imported)."""
-    from swarm.emulate import _die_with_parent
+    from swarm.emulate import fork_and_wait
     import msgpack  # noqa: F401
     import swarm.messages  # noqa: F401
     import swarm.transport.zenoh_backend  # noqa: F401  (zenoh itself only after the fork)
@@ -339,7 +339,6 @@ def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: 
     fires = read_pattern(pattern)
     if fires is not None and len(fires) != sc.n:
         raise ValueError(f"pattern {pattern}: {len(fires)} agents, scenario has {sc.n}")
-    children: dict[int, int] = {}
     if os.environ.get("SWARM_FLOOR_PRELOAD_SO") == "1":  # experiment knob: map zenoh's .so (no import) pre-fork
         import ctypes
         import importlib.util
@@ -351,43 +350,9 @@ def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: 
         import gc
         gc.collect()
         gc.freeze()
-
-    def stop(signum, frame):
-        for pid in children.values():
-            try:
-                os.kill(pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    for i in range(sc.n):
-        pid = os.fork()
-        if pid == 0:
-            code = 1
-            try:
-                signal.signal(signal.SIGTERM, signal.SIG_DFL)
-                signal.signal(signal.SIGINT, signal.SIG_DFL)
-                _die_with_parent()
-                code = agent_main(scenario, sets, i=i, run=run, connect=connect, every=every, shapes=shapes,
-                                  fires=fires[i] if fires is not None else None)
-            except BaseException as exc:
-                print(f"floor agent {i}: {exc!r}", file=sys.stderr)
-            finally:
-                sys.stdout.flush()
-                sys.stderr.flush()
-                os._exit(code)
-        children[i] = pid
-        print(f"AGENT {i} {pid}", flush=True)
-    while children:
-        try:
-            pid, _ = os.wait()
-        except ChildProcessError:
-            break
-        except InterruptedError:
-            continue
-        for i, p in list(children.items()):
-            if p == pid:
-                del children[i]
+    fork_and_wait(range(sc.n), lambda i: agent_main(scenario, sets, i=i, run=run, connect=connect, every=every,
+                                                    shapes=shapes, fires=fires[i] if fires is not None else None),
+                  label="floor agent")
     return 0
 
 

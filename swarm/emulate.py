@@ -212,6 +212,19 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
     # Never import zenoh itself before forking: a child forked from a process
     # that has loaded zenoh's native module loses messages and stalls (measured
     # with eclipse-zenoh 1.10.2); each child imports it after the fork.
+    def child(i: int) -> int:
+        creds = str(Path(creds_dir) / f"agent-{i}.json") if creds_dir else None
+        return agent_main(scenario, sets, agent_id=i, run=run, connect=connect, mode=mode, seed=seed,
+                          faults_file=faults_file, fault_specs=fault_specs, sc=sc, creds=creds)
+    return fork_and_wait(ids, child)
+
+
+def fork_and_wait(ids, child, label: str = "agent") -> int:
+    """Fork one process per id running ``child(id) -> exit code``; report
+    ``AGENT <id> <pid>`` on stdout; on SIGTERM/SIGINT stop the children; wait
+    for all of them.  Returns the worst positive exit code (signals — a kill
+    fault, a stop — are not failures).  Shared by the agent host and the
+    benchmark's floor, so both have the same process layout."""
     children: dict[int, int] = {}
 
     def stop(signum, frame):
@@ -230,11 +243,9 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 signal.signal(signal.SIGINT, signal.SIG_DFL)
                 _die_with_parent()
-                creds = str(Path(creds_dir) / f"agent-{i}.json") if creds_dir else None
-                code = agent_main(scenario, sets, agent_id=i, run=run, connect=connect, mode=mode, seed=seed,
-                                  faults_file=faults_file, fault_specs=fault_specs, sc=sc, creds=creds)
+                code = child(i)
             except BaseException as exc:  # never return into the host's loop
-                print(f"agent {i}: {exc!r}", file=sys.stderr)
+                print(f"{label} {i}: {exc!r}", file=sys.stderr)
             finally:
                 sys.stdout.flush()
                 sys.stderr.flush()
@@ -253,7 +264,7 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
             if p == pid:
                 del children[i]
                 code = os.waitstatus_to_exitcode(status)
-                if code > 0 and code != EXIT_INT:      # a signal (kill fault, stop) is not a failure
+                if code > 0 and code != EXIT_INT:
                     worst = max(worst, code)
     return worst
 

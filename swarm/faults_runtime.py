@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import msgpack
-import numpy as np
 
 from swarm import faults as fl
 

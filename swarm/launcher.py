@@ -186,7 +186,6 @@ class StateMonitor:
 def write_world_lost(out_dir: Path, sc, monitor: StateMonitor) -> dict:
     """summary.json (complete = false, world_lost = true) and trajectory.npz from the state stream."""
     import numpy as np
-    from swarm import metrics
     from swarm.physics import Physics
     from swarm.recorder import Recorder
     phys = Physics(sc)

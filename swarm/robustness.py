@@ -10,7 +10,6 @@ which the lockstep emulator reproduces bit for bit under the same plan
 from __future__ import annotations
 
 import json
-import math
 import os
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
