@@ -77,12 +77,14 @@ TRAJECTORY_ARRAYS: dict[str, tuple[str, str]] = {
 }
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def _atomic(path: Path, write, suffix: str = "") -> None:
+    """Write ``path`` through ``write(tmp_path)`` and an atomic rename, so a crash
+    never leaves half a file; the result is readable by everyone (0644)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+        write(tmp)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
@@ -91,6 +93,10 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    _atomic(path, lambda tmp: Path(tmp).write_bytes(data))
 
 
 def _jsonable(x: Any) -> Any:
@@ -130,19 +136,8 @@ def write_trajectory(run_dir: str | os.PathLike, arrays: dict[str, np.ndarray]) 
     if missing:
         raise ValueError(f"trajectory is missing arrays {missing}")
     path = Path(run_dir) / "trajectory.npz"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".trajectory.", suffix=".npz")
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    _atomic(path, lambda tmp: np.savez_compressed(tmp, **{k: np.asarray(v) for k, v in arrays.items()}),
+            suffix=".npz")
     return path
 
 
