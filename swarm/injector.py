@@ -20,20 +20,9 @@ from typing import Callable
 import msgpack
 
 from swarm import faults as fl
+from swarm.launcher import _exists   # alive and not a zombie
 
 log = logging.getLogger("swarm.injector")
-
-
-def _gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(")")[-1].split()[0] in ("Z", "X")
-    except OSError:
-        return True
 
 
 class ProcessInjector:
@@ -98,7 +87,7 @@ class ProcessInjector:
             except ProcessLookupError:
                 pass
             deadline = time.monotonic() + 5.0
-            while not _gone(pid) and time.monotonic() < deadline:
+            while _exists(pid) and time.monotonic() < deadline:
                 time.sleep(0.005)
         return {"tick": k, "agent": i, "action": what, "pid": pid}
 
