@@ -92,6 +92,7 @@ class Agent:
         self._test = None
         self._phase1_tick = -1
         self._first_seq_sync = True
+        self._early: tuple[int, bytes] | None = None   # (tick, cmd) computed in phase 1
 
     # -- callbacks (transport threads) ---------------------------------------
 
@@ -248,6 +249,7 @@ class Agent:
     def phase1(self, k: int, seqs: list) -> bool:
         """Sense, test the trigger, publish event and ready.  Returns False if sensing failed."""
         self.on_tick(k)
+        self._early = None
         if self._first_seq_sync:
             # A restarted agent continues its predecessor's seq numbering, and waits
             # for no event older than its first tick (it takes fresh memories).
@@ -279,6 +281,14 @@ class Agent:
         self._publish_event(fired, k)
         self.t.put(f"ready/{self.i}", msg.encode("ready", i=self.i, k=k, triggered=fired, seq=self.seq))
         self._fired, self._test, self._phase1_tick = fired, test, k
+        if not fired and self._lockstep and self.sc.event_latency == 0:
+            # Without an own trigger ū is held, and the CBF filter needs only this
+            # tick's sense: the command does not depend on the neighbours' events of
+            # this tick (they only set memories, read at the next trigger).  Compute
+            # it now, while the world collects the other agents' readies, and send it
+            # in phase 2 once those events are in — the same numbers, the same order
+            # of messages, less work between clock phase 2 and cmd.
+            self._early = (k, self._command(k))
         return True
 
     def phase2(self, k: int, seqs: list) -> None:
@@ -293,17 +303,23 @@ class Agent:
         if self._dropout:
             self._send_held(k)
             return
+        early, self._early = self._early, None
+        payload = early[1] if early is not None and early[0] == k else self._command(k)
+        self.t.put(f"cmd/{self.i}", payload)
+        self.stats.ticks += 1
+
+    def _command(self, k: int) -> bytes:
+        """Update the control (own memories, ū if triggered, CBF filter) and encode tick k's ``cmd``."""
         out = self.ctl.update(np.array([self._fired]))
         u = out.u[0]
         cmd = si_to_unicycle(out.u, np.array([self._theta]), self.sc.robot.l_m)[0] if self.sc.unicycle else np.zeros(2)
         test = self._test
-        self.t.put(f"cmd/{self.i}", msg.encode(
+        st = self.ctl.qp_stats
+        return msg.encode(
             "cmd", i=self.i, k=k, u=u.tolist(), cmd=cmd.tolist(), tau1=bool(out.tau1[0]), tau2=bool(out.tau2[0]),
             qp=bool(out.qp_active[0]), u_bar=self.ctl.u_bar[0].tolist(), e=float(test.e_norm[0]),
             thr=float(test.threshold[0]) if np.isfinite(test.threshold[0]) else -1.0, lhs=float(test.lhs[0]),
-            period_s=self._period, qps=self.ctl.qp_stats.solves, qpf=self.ctl.qp_stats.fallbacks,
-            qpi=self.ctl.qp_stats.infeasible))
-        self.stats.ticks += 1
+            period_s=self._period, qps=st.solves, qpf=st.fallbacks, qpi=st.infeasible)
 
     def _send_held(self, k: int) -> None:
         """Command of a tick without a sense: the held input, no events."""

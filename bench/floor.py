@@ -111,7 +111,7 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
     def stop(signum, frame):
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, stop)
-    t = _open(run, listen=[listen], router=True, open_timeout_s=sc.emulator["start_timeout_s"])
+    t = _open(run, listen=[listen], router=True, open_timeout_s=sc.emulator["start_timeout_s"], direct=True)
     cond = threading.Condition()
     state = {"k": 0, "ready": set(), "cmds": set(), "alive": set()}
     seqs = [0] * n
@@ -185,6 +185,7 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
             return code
         result["startup_s"] = time.monotonic() - t0
         durations = []
+        stamps = []          # (clock 1, last ready, last cmd) per tick, as the world records them
         stalled = 0
         w0 = time.perf_counter()
         for k in range(ticks):
@@ -196,10 +197,12 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
                 expect = set(state["alive"])
             clock(k, 1)
             ok = wait("ready", time.monotonic() + timeout, expect)
+            t1 = time.perf_counter()
             with cond:
                 got = set(state["ready"])
             clock(k, 2)
             ok = wait("cmds", time.monotonic() + timeout, got) and ok
+            stamps.append((a, t1, time.perf_counter()))
             if not ok:
                 result["timeouts"] += 1
                 stalled += 1
@@ -222,6 +225,8 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
         durations.sort()
         q = lambda f: durations[min(len(durations) - 1, int(f * len(durations)))] * 1e3  # noqa: E731
         result.update(tick_ms_p50=q(0.5), tick_ms_p90=q(0.9), tick_ms_max=durations[-1] * 1e3)
+        from world.world import timing_summary
+        result["lockstep_timing"] = timing_summary(stamps)
     except KeyboardInterrupt:
         code = 130
     finally:
@@ -248,7 +253,7 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
     sc, nbrs_all, _ = shapes or _shapes(scenario, sets)
     nbrs, dim = nbrs_all[i], sc.dim
     timeout = sc.emulator["phase_timeout_s"]
-    t = _open(run, connect=[connect], open_timeout_s=sc.emulator["start_timeout_s"])
+    t = _open(run, connect=[connect], open_timeout_s=sc.emulator["start_timeout_s"], role="agent")
     clocks: "queue.Queue[dict | None]" = queue.Queue()
     cond = threading.Condition()
     got = {j: 0 for j in nbrs}              # highest event seq received from j

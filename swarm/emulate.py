@@ -42,10 +42,19 @@ def credentials(path: str | None) -> tuple[str | None, str | None]:
 
 
 def open_transport(run: str, *, connect: list[str] = (), listen: list[str] = (), router: bool = False,
-                   creds: str | None = None, open_timeout_s: float = 10.0, role: str | None = None):
+                   creds: str | None = None, open_timeout_s: float = 10.0, role: str | None = None,
+                   direct: bool = False):
     """Open this process's Zenoh session (``role``: "agent", "client" or "router";
     the compact runtime is applied per :func:`swarm.launcher.runtime_policy`
-    unless ``ZENOH_RUNTIME`` is already set)."""
+    unless ``ZENOH_RUNTIME`` is already set).
+
+    ``direct``: run the callbacks on Zenoh's receive threads instead of the
+    transport's dispatcher threads — for a process whose callbacks never block
+    and never call ``get`` (the world: it answers and records, its main thread
+    does the waiting), on Zenoh's default multi-threaded runtime.  It saves a
+    thread hand-off per message (measured: world CPU per tick −10 %, lockstep
+    rate +8 % at N = 6).  Not for agents: on the compact runtime the one Zenoh
+    worker would wait for the GIL held by the controller."""
     from swarm.launcher import wants_compact
     from swarm.transport.zenoh_backend import ZenohTransport, apply_zenoh_runtime_env
     role = role or ("router" if router else "client")
@@ -54,7 +63,8 @@ def open_transport(run: str, *, connect: list[str] = (), listen: list[str] = (),
     user, password = credentials(creds)
     mode = "router" if router else "client"
     return ZenohTransport(run, mode=mode, connect=list(connect), listen=list(listen), user=user,
-                          password=password, open_timeout_s=open_timeout_s, direct_callbacks=False)
+                          password=password, open_timeout_s=open_timeout_s,
+                          direct_callbacks=direct and not wants_compact(role))
 
 
 class _Stop(Exception):
@@ -76,7 +86,7 @@ def world_main(scenario: str, sets: list[str], *, run: str, out: str, connect: l
     from swarm import faults_runtime
     plan = faults_runtime.load_plan(sc, faults_file, fault_specs)
     t = open_transport(run, connect=connect, listen=listen, router=bool(listen) and not connect, creds=creds,
-                       open_timeout_s=sc.emulator["start_timeout_s"])
+                       open_timeout_s=sc.emulator["start_timeout_s"], direct=True)
     logger = None
     if not no_recording:
         logger = _live_logger(sc, run, out, mode, viewer, web)

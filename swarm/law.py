@@ -28,20 +28,33 @@ def slot_sum(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Σ over neighbour slots (axis 1) in slot order; masked slots contribute 0.
 
     ``x`` is ``(A, m)`` or ``(A, m, D)``; returns ``(A,)`` or ``(A, D)``.
+    ``np.add.accumulate`` adds strictly left to right (acc₀ = x₀, acc_s =
+    acc_{s−1} + x_s), so this is the slot-by-slot loop in one call.
     """
     xm = np.where(mask.reshape(mask.shape + (1,) * (x.ndim - 2)), x, 0.0)
-    acc = xm[:, 0].copy()
-    for s in range(1, xm.shape[1]):
-        acc = acc + xm[:, s]
+    return np.add.accumulate(xm, axis=1)[:, -1]
+
+
+#: Below this many elements :func:`sq_norm` and :func:`dot` use one
+#: left-to-right ``np.add.accumulate`` (fewer calls: an agent's own small
+#: arrays); above it, the explicit component loop (faster on the reference's
+#: large batches).  Both add the components in the same order: same bits.
+_ACCUMULATE_MAX = 256
+
+
+def _component_sum(prod: np.ndarray) -> np.ndarray:
+    """Σ over the last axis, components added in order (see :data:`_ACCUMULATE_MAX`)."""
+    if prod.size <= _ACCUMULATE_MAX:
+        return np.add.accumulate(prod, axis=-1)[..., -1]
+    acc = prod[..., 0]
+    for d in range(1, prod.shape[-1]):
+        acc = acc + prod[..., d]
     return acc
 
 
 def sq_norm(v: np.ndarray) -> np.ndarray:
     """‖v‖² over the last axis, components added in order."""
-    acc = v[..., 0] * v[..., 0]
-    for d in range(1, v.shape[-1]):
-        acc = acc + v[..., d] * v[..., d]
-    return acc
+    return _component_sum(v * v)
 
 
 def norm(v: np.ndarray) -> np.ndarray:
@@ -51,10 +64,7 @@ def norm(v: np.ndarray) -> np.ndarray:
 
 def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """aᵀb over the last axis, components added in order."""
-    acc = a[..., 0] * b[..., 0]
-    for d in range(1, a.shape[-1]):
-        acc = acc + a[..., d] * b[..., d]
-    return acc
+    return _component_sum(a * b)
 
 
 def distance_error(delta2: np.ndarray, dd2: np.ndarray) -> np.ndarray:

@@ -31,6 +31,22 @@ from swarm.recorder import Recorder
 log = logging.getLogger("swarm.world")
 
 
+def timing_summary(stamps: list[tuple[float, float, float]]) -> dict:
+    """Where a lockstep tick's time goes, from the (clock 1, last ready, last cmd)
+    times of each tick: median and 90th percentile [ms] of ``phase1`` (clock 1 to
+    the last ready: sensing and trigger tests), ``phase2`` (to the last cmd:
+    events and control) and ``world`` (the last cmd to the next clock 1:
+    recording and integrating)."""
+    out: dict = {"ticks": len(stamps)}
+    if len(stamps) >= 2:
+        t = np.asarray(stamps)
+        parts = {"phase1": t[:, 1] - t[:, 0], "phase2": t[:, 2] - t[:, 1], "world": t[1:, 0] - t[:-1, 2]}
+        for name, d in parts.items():
+            out[f"{name}_ms_p50"] = float(np.percentile(d, 50) * 1e3)
+            out[f"{name}_ms_p90"] = float(np.percentile(d, 90) * 1e3)
+    return out
+
+
 class World:
     """World of scenario ``sc`` on ``transport``; results go to ``out_dir``.
 
@@ -76,6 +92,7 @@ class World:
         self._cmds: dict[int, dict] = {}
         self._p = self.phys.points()
         self._theta = self.phys.headings()
+        self._plist, self._thlist = self._p.tolist(), self._theta.tolist()
         self._handles: list = []
         self.state_log: list[dict[str, Any]] = []       # agent state changes (tick, agent, state)
         self.timeouts = np.zeros(n, dtype=np.int64)
@@ -97,16 +114,21 @@ class World:
             self.dec._reject(key, "field:nbrs")
             return None
         with self._lock:
-            p, theta, k = self._p, self._theta, self.k
+            p, theta, k, plist, thlist = self._p, self._theta, self.k, self._plist, self._thlist
+        if self.sense_filter is None:
+            # r_ij = p_j − p_i from the tick's positions as Python floats: the same
+            # IEEE subtraction as numpy's, without array overhead (one reply per agent per tick).
+            pi = plist[i]
+            r = [[a - b for a, b in zip(plist[j], pi)] for j in nbrs]
+            return msg.encode("sense", i=i, k=k, p=pi, theta=thlist[i], r=r)
         idx = np.asarray(nbrs, dtype=np.int64)
         r = p[idx] - p[i]
         pi = p[i]
         th = float(theta[i])
         rows = None
-        if self.sense_filter is not None:
-            pi, th, r, seen = self.sense_filter(i, k, pi, th, r, idx)
-            if seen is not None and not seen.all():
-                rows = [row.tolist() if ok else None for row, ok in zip(r, seen)]   # null: not seen
+        pi, th, r, seen = self.sense_filter(i, k, pi, th, r, idx)
+        if seen is not None and not seen.all():
+            rows = [row.tolist() if ok else None for row, ok in zip(r, seen)]   # null: not seen
         return msg.encode("sense", i=i, k=k, p=pi.tolist(), theta=th, r=r.tolist() if rows is None else rows)
 
     def _on_ready(self, key: str, payload: bytes) -> None:
@@ -247,10 +269,13 @@ class World:
     def _snapshot(self, k: int, record: bool = True) -> None:
         """Open tick k: the state the sensing queryable answers from (and record it)."""
         p = self.phys.points()
+        theta = self.phys.headings()
+        plist, thlist = p.tolist(), theta.tolist()
         with self._lock:
             self.k = k
             self._p = p
-            self._theta = self.phys.headings()
+            self._theta = theta
+            self._plist, self._thlist = plist, thlist
             self._ready = {}
             if self.mode == "lockstep":
                 self._cmds = {}
@@ -261,7 +286,8 @@ class World:
         p = self._p
         self.rec.state(k, self.phys.pose, p, self.phys.formation_error(p))
 
-    def _record_cmds(self, k: int, cmds: dict[int, dict]) -> np.ndarray:
+    def _commands(self, k: int, cmds: dict[int, dict]) -> tuple[np.ndarray, np.ndarray]:
+        """The commands the plant applies at tick k (after cmd faults) and which robots move."""
         n, sc = self.sc.n, self.sc
         dim = 2 if sc.unicycle else sc.dim
         vec = np.zeros((n, dim))
@@ -271,6 +297,11 @@ class World:
             if i in cmds or self.alive[i]:
                 vec[i] = m["cmd"] if sc.unicycle else m["u"]
                 moving[i] = True
+        return vec, moving
+
+    def _record_control(self, k: int, cmds: dict[int, dict]) -> None:
+        """Record the controllers' telemetry of tick k from their cmd messages."""
+        n = self.sc.n
         if cmds:
             rows = list(cmds)
             ms = [cmds[i] for i in rows]
@@ -283,7 +314,10 @@ class World:
         reported = np.zeros(n, dtype=bool)
         reported[list(cmds)] = True
         self.rec.a["alive"][k] = reported
-        return vec, moving
+
+    def _record_cmds(self, k: int, cmds: dict[int, dict]) -> tuple[np.ndarray, np.ndarray]:
+        self._record_control(k, cmds)
+        return self._commands(k, cmds)
 
     def _step(self, k: int, vec: np.ndarray, moving: np.ndarray, post: bool = True) -> None:
         applied = self.phys.step(vec, moving)
@@ -315,49 +349,71 @@ class World:
                              wall_time=time.time() if self.mode == "realtime" else None,
                              states=changes or None)
 
+    def _record_off_path(self, k: int, pending: tuple[int, dict] | None) -> None:
+        """While the agents work (off the critical path of the round): record the
+        previous tick's controls, publish and log it, record tick k's state."""
+        self._flush(pending)
+        self._record_state(k)
+        return None
+
+    def _flush(self, pending: tuple[int, dict] | None, post: bool = True) -> None:
+        if pending is not None:
+            self._record_control(*pending)
+            if post:
+                self._post(pending[0])
+
     def run_lockstep(self, ticks: int | None = None) -> None:
         K = self.sc.ticks if ticks is None else ticks
         timeout = self.sc.emulator["phase_timeout_s"]
         one_phase = self.sc.event_latency >= 1
-        pending = None       # a tick whose state publication and viewer logging are still to do
-        for k in range(K):
-            self._snapshot(k, record=False)
-            self.on_tick(k)
-            if self.before_tick is not None:
-                self.before_tick(k, self)          # process faults of this tick (kill, freeze, restart)
-            with self._lock:
-                expect = self.alive.copy()
-            if self.frozen is not None:
-                fz = self.frozen(k)
-                for i in range(self.sc.n):
-                    if i in fz:
-                        expect[i] = False          # the plan holds it frozen: do not wait for it
-                        self._note_state(k, i, "frozen")
-                    elif self.alive[i]:
-                        self._note_state(k, i, "alive", only_after="frozen")
-            self._clock(k, 1)
-            # While the agents sense and test their triggers, the world records
-            # tick k and publishes the previous tick (off the critical path).
-            self._record_state(k)
-            if pending is not None:
-                self._post(pending)
-                pending = None
-            if one_phase:
-                # Readies carry the event seqs the next clock announces: wait for them too
-                # (ready and cmd arrive on different subscriber threads, in either order).
-                got = self._wait(self._ready, expect, timeout)
-                self._wait(self._cmds, got, timeout)
-            else:
-                got = self._wait(self._ready, expect, timeout)
-                self._clock(k, 2)
-                self._wait(self._cmds, got, timeout)
-            with self._lock:
-                cmds = dict(self._cmds)
-            vec, moving = self._record_cmds(k, cmds)
-            self._step(k, vec, moving, post=False)
-            pending = k
-        if pending is not None:
-            self._post(pending)
+        pending = None       # (tick, cmds) whose recording, publication and viewer logging are still to do
+        timing: list[tuple[float, float, float]] = []   # per tick: clock 1, last ready, last cmd [s]
+        try:
+            for k in range(K):
+                self._snapshot(k, record=False)
+                self.on_tick(k)
+                if self.before_tick is not None:
+                    self.before_tick(k, self)          # process faults of this tick (kill, freeze, restart)
+                with self._lock:
+                    expect = self.alive.copy()
+                if self.frozen is not None:
+                    fz = self.frozen(k)
+                    for i in range(self.sc.n):
+                        if i in fz:
+                            expect[i] = False          # the plan holds it frozen: do not wait for it
+                            self._note_state(k, i, "frozen")
+                        elif self.alive[i]:
+                            self._note_state(k, i, "alive", only_after="frozen")
+                t0 = time.perf_counter()
+                self._clock(k, 1)
+                if one_phase:
+                    pending = self._record_off_path(k, pending)
+                    # Readies carry the event seqs the next clock announces: wait for them too
+                    # (ready and cmd arrive on different subscriber threads, in either order).
+                    got = self._wait(self._ready, expect, timeout)
+                    t1 = time.perf_counter()
+                    self._wait(self._cmds, got, timeout)
+                else:
+                    got = self._wait(self._ready, expect, timeout)
+                    t1 = time.perf_counter()
+                    self._clock(k, 2)
+                    # Phase 1 is the busy one for the world (it answers every agent's
+                    # sense query): record and publish while the agents compute their controls.
+                    pending = self._record_off_path(k, pending)
+                    self._wait(self._cmds, got, timeout)
+                t2 = time.perf_counter()
+                with self._lock:
+                    cmds = dict(self._cmds)
+                # Between the last cmd and the next clock only what the next tick needs.
+                vec, moving = self._commands(k, cmds)
+                self._step(k, vec, moving, post=False)
+                pending = (k, cmds)
+                timing.append((t0, t1, t2))
+            self._flush(pending)
+            pending = None
+        finally:
+            self._flush(pending, post=False)     # interrupted: keep the last tick's controls
+            self.rec.extra["lockstep_timing"] = timing_summary(timing)
 
     # -- realtime -----------------------------------------------------------------
 
