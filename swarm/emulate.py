@@ -155,14 +155,16 @@ def _live_logger(sc, run, out, mode, viewer, web):
 
 def agent_main(scenario: str, sets: list[str], *, agent_id: int, run: str, connect: list[str],
                mode: str = "lockstep", seed: int | None = None, creds: str | None = None,
-               faults_file: str | None = None, fault_specs: list[str] = (), sc=None) -> int:
-    """Run one agent process; returns an exit code.  ``sc``: an already loaded scenario."""
+               faults_file: str | None = None, fault_specs: list[str] = (), sc=None, plan=None) -> int:
+    """Run one agent process; returns an exit code.  ``sc``, ``plan``: an already loaded
+    scenario and fault plan (the agent host loads them once, before forking)."""
     if sc is None:
         sc = load_scenario(scenario, sets, seed)
     signal.signal(signal.SIGTERM, _raise_stop)
     from agents.agent import Agent, WorldLost
     from swarm import faults_runtime
-    plan = faults_runtime.load_plan(sc, faults_file, fault_specs)
+    if plan is None:
+        plan = faults_runtime.load_plan(sc, faults_file, fault_specs)
     try:
         t = open_transport(run, connect=connect, creds=creds, open_timeout_s=sc.emulator["start_timeout_s"],
                            role="agent")
@@ -217,15 +219,16 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
     sc = load_scenario(scenario, sets, seed)     # validated once, inherited by the children
     import agents.agent  # noqa: F401  (warm imports shared by the children)
     import msgpack  # noqa: F401
-    from swarm import faults_runtime  # noqa: F401
+    from swarm import faults_runtime
     import swarm.transport.zenoh_backend  # noqa: F401  (imports zenoh lazily)
+    plan = faults_runtime.load_plan(sc, faults_file, fault_specs)   # likewise loaded once
     # Never import zenoh itself before forking: a child forked from a process
     # that has loaded zenoh's native module loses messages and stalls (measured
     # with eclipse-zenoh 1.10.2); each child imports it after the fork.
     def child(i: int) -> int:
         creds = str(Path(creds_dir) / f"agent-{i}.json") if creds_dir else None
         return agent_main(scenario, sets, agent_id=i, run=run, connect=connect, mode=mode, seed=seed,
-                          faults_file=faults_file, fault_specs=fault_specs, sc=sc, creds=creds)
+                          faults_file=faults_file, fault_specs=fault_specs, sc=sc, plan=plan, creds=creds)
     return fork_and_wait(ids, child)
 
 
@@ -245,6 +248,7 @@ def fork_and_wait(ids, child, label: str = "agent") -> int:
                 pass
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    prctl = _prepare_fork()
     for i in ids:
         pid = os.fork()
         if pid == 0:  # child
@@ -252,7 +256,7 @@ def fork_and_wait(ids, child, label: str = "agent") -> int:
             try:
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 signal.signal(signal.SIGINT, signal.SIG_DFL)
-                _die_with_parent()
+                _die_with_parent(prctl)
                 code = child(i)
             except BaseException as exc:  # never return into the host's loop
                 print(f"{label} {i}: {exc!r}", file=sys.stderr)
@@ -279,12 +283,48 @@ def fork_and_wait(ids, child, label: str = "agent") -> int:
     return worst
 
 
-def _die_with_parent() -> None:
-    """Linux: deliver SIGTERM to this process when its parent dies."""
+def _prepare_fork():
+    """Work done once in the forking process instead of once per child, so that
+    the children share its result (copy-on-write) instead of each writing its
+    own copy: every page a child writes — a first import, a dynamic link, a
+    ``ctypes`` binding, even the reference counts of the objects it touches —
+    becomes private to it (PSS per agent, ``swarm bench``).
+
+    * import :mod:`swarm.launcher`, which :func:`open_transport` imports in
+      every child (compiled from source when bytecode is not cached);
+    * map zenoh's native library (``dlopen``, relocations done once) without
+      importing the ``zenoh`` Python module, which each child still imports
+      after the fork (its constructors only record argv; no thread, no runtime);
+    * ``malloc_trim(0)``: return the free pages of the C heap to the kernel, so
+      the children do not inherit them;
+    * resolve ``prctl`` for :func:`_die_with_parent`.
+
+    Returns the ``prctl`` function (None where unavailable)."""
+    import swarm.launcher  # noqa: F401
+    prctl = None
     try:
         import ctypes
+        import importlib.util
+        spec = importlib.util.find_spec("zenoh")      # locates the package without importing it
+        if spec is not None and spec.origin:
+            so = Path(spec.origin).with_name("zenoh.abi3.so")
+            if so.exists():
+                ctypes.CDLL(str(so))
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        prctl = libc.prctl
+        libc.malloc_trim(0)
+    except Exception:  # pragma: no cover - non-Linux / no glibc
+        pass
+    return prctl
+
+
+def _die_with_parent(prctl=None) -> None:
+    """Linux: deliver SIGTERM to this process when its parent dies."""
+    try:
+        if prctl is None:
+            import ctypes
+            prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
         PR_SET_PDEATHSIG = 1
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except Exception:  # pragma: no cover - non-Linux
         pass
