@@ -105,21 +105,25 @@ def _make_csc(ext, shape, data, indices, indptr):
                     del sys.modules[name]
 
 
-def constraint_rows(r: np.ndarray, mask: np.ndarray, delta_min: float, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+def constraint_rows(r: np.ndarray, mask: np.ndarray | None, delta_min: float, gamma: float,
+                    delta2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rows ``a = r_ij`` and bounds ``b = γ h_ij³`` of the CBF constraints a·u ≤ b.
 
-    ``r`` (A, m, D) current relative positions; returns a (A, m, D), b (A, m).
+    ``r`` (A, m, D) current relative positions (``delta2``: their squared norms,
+    if already computed); returns a (A, m, D), b (A, m).
     """
-    h = sq_norm(r) - delta_min * delta_min
+    h = (sq_norm(r) if delta2 is None else delta2) - delta_min * delta_min
     return r, gamma * (h * h * h)
 
 
-def feasible(u: np.ndarray, r: np.ndarray, mask: np.ndarray, delta_min: float, gamma: float,
-             u_max: float) -> np.ndarray:
-    """Whether each agent's input ``u`` (A, D) satisfies all its constraints."""
-    a, b = constraint_rows(r, mask, delta_min, gamma)
+def feasible(u: np.ndarray, r: np.ndarray, mask: np.ndarray | None, delta_min: float, gamma: float,
+             u_max: float, delta2: np.ndarray | None = None) -> np.ndarray:
+    """Whether each agent's input ``u`` (A, D) satisfies all its constraints
+    (``mask = None``: every slot is a neighbour)."""
+    a, b = constraint_rows(r, mask, delta_min, gamma, delta2)
     lhs = dot(a, u[:, None, :])
-    ok_cbf = ((lhs <= b + FEAS_TOL * np.maximum(1.0, np.abs(b))) | ~mask).all(axis=1)
+    ok = lhs <= b + FEAS_TOL * np.maximum(1.0, np.abs(b))
+    ok_cbf = (ok if mask is None else ok | ~mask).all(axis=1)
     ok_box = (np.abs(u) <= u_max * (1.0 + FEAS_TOL)).all(axis=1)
     return ok_cbf & ok_box
 

@@ -28,10 +28,12 @@ def slot_sum(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Σ over neighbour slots (axis 1) in slot order; masked slots contribute 0.
 
     ``x`` is ``(A, m)`` or ``(A, m, D)``; returns ``(A,)`` or ``(A, D)``.
+    ``mask = None``: every slot holds a neighbour (an agent's own batch; the
+    same bits as an all-true mask, without the masking).
     ``np.add.accumulate`` adds strictly left to right (acc₀ = x₀, acc_s =
     acc_{s−1} + x_s), so this is the slot-by-slot loop in one call.
     """
-    xm = np.where(mask.reshape(mask.shape + (1,) * (x.ndim - 2)), x, 0.0)
+    xm = x if mask is None else np.where(mask.reshape(mask.shape + (1,) * (x.ndim - 2)), x, 0.0)
     return np.add.accumulate(xm, axis=1)[:, -1]
 
 
@@ -104,8 +106,9 @@ class TriggerTest:
     z_norm: np.ndarray      #: (A,) ‖z_i‖
 
 
-def event_distr(p: np.ndarray, r: np.ndarray, mask: np.ndarray, dd2: np.ndarray,
-                mem_self: np.ndarray, mem_nbr: np.ndarray, sigma: float | np.ndarray) -> TriggerTest:
+def event_distr(p: np.ndarray, r: np.ndarray, mask: np.ndarray | None, dd2: np.ndarray,
+                mem_self: np.ndarray, mem_nbr: np.ndarray, sigma: float | np.ndarray,
+                delta2: np.ndarray | None = None) -> TriggerTest:
     """The distributed trigger (eq. ``event_distr``) at the current positions.
 
     Parameters
@@ -116,11 +119,13 @@ def event_distr(p: np.ndarray, r: np.ndarray, mask: np.ndarray, dd2: np.ndarray,
     mem_self : (A, D) p_i(t_ki), own position at the last own trigger [m]
     mem_nbr : (A, m, D) p_j(t_kj) as agent i remembers it [m]
     sigma : σ_i ∈ (0, 1)
+    delta2 : optional (A, m) δ_ij² = ‖r_ij‖² (:func:`sq_norm` of ``r``) if already computed
 
     The measurement errors are e_i = p_i(t_ki) − p_i(t_k) and
     e_j = p_j(t_kj) − p_j(t_k), with p_j(t_k) = p_i(t_k) + r_ij.
     """
-    delta2 = sq_norm(r)
+    if delta2 is None:
+        delta2 = sq_norm(r)
     delta = np.sqrt(delta2)
     d_ij = distance_error(delta2, dd2)
     z = z_vector(r, d_ij, mask)
@@ -132,11 +137,14 @@ def event_distr(p: np.ndarray, r: np.ndarray, mask: np.ndarray, dd2: np.ndarray,
     e_i = mem_self - p
     e_j = mem_nbr - (p[:, None, :] + r)
     lhs = norm(e_j - e_i[:, None, :])
-    fires = (lhs >= thr) & mask
+    fires = lhs >= thr
+    if mask is not None:
+        fires &= mask
+        lhs, thr = np.where(mask, lhs, 0.0), np.where(mask, thr, np.inf)
     return TriggerTest(
         triggered=fires.any(axis=1),
-        lhs=np.where(mask, lhs, 0.0).max(axis=1),
-        threshold=np.where(mask, thr, np.inf).min(axis=1),
+        lhs=lhs.max(axis=1),
+        threshold=thr.min(axis=1),
         e_norm=norm(e_i),
         beta=beta_i,
         z_norm=z_norm,

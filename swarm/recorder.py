@@ -46,14 +46,34 @@ class Recorder:
         self.ticks = 0
         self.t0 = time.perf_counter()
         self.extra: dict[str, Any] = {}
+        self._due: list[int] = []          # ticks whose F(t) and min distance are still to compute
+        #: F(t) from controlled points (N, D), for :meth:`state` with ``F = None``
+        self.formation_error = None
 
-    def state(self, k: int, pose: np.ndarray, p: np.ndarray, F: float) -> None:
-        """Record the true state sampled before the plant step of tick k."""
-        self.a["pose"][k] = pose
-        self.a["p"][k] = p
-        self.a["F"][k] = F
-        self.a["min_dist"][k] = metrics.min_pairwise_distance(p)
+    def state(self, k: int, pose: np.ndarray, p: np.ndarray, F: float | None) -> None:
+        """Record the true state sampled before the plant step of tick k.
+
+        ``F = None``: F(t) and the smallest distance of this tick are computed
+        when the run is read or written (:meth:`arrays`) by
+        :attr:`formation_error` — the same function on the same numbers, done
+        after the run instead of inside its lockstep loop (the world process).
+        """
+        a = self.a
+        a["pose"][k] = pose
+        a["p"][k] = p
+        if F is None:
+            self._due.append(k)
+        else:
+            a["F"][k] = F
+            a["min_dist"][k] = metrics.min_pairwise_distance(p)
         self.ticks = max(self.ticks, k + 1)
+
+    def _fill_due(self) -> None:
+        a = self.a
+        for k in self._due:
+            a["F"][k] = self.formation_error(a["p"][k])
+            a["min_dist"][k] = metrics.min_pairwise_distance(a["p"][k])
+        self._due.clear()
 
     def control(self, k: int, rows, *, triggered, cbf_event, qp_active, u_bar, u,
                 e_norm, threshold, trigger_lhs, cmd=None) -> None:
@@ -71,6 +91,7 @@ class Recorder:
             a["cmd"][k, rows] = cmd
 
     def arrays(self) -> dict[str, np.ndarray]:
+        self._fill_due()
         k = self.ticks
         out = {}
         for name, arr in self.a.items():

@@ -91,6 +91,9 @@ class Controllers:
             self.mask[row, :k] = True
             self.dd2[row, :k] = d2
             self.slot_of.append({int(j): s for s, j in enumerate(nb)})
+        #: the mask for the law's functions: None when every slot is a neighbour
+        #: (an agent's own batch), which skips the masking and gives the same bits
+        self._m = None if self.mask.all() else self.mask
         self.mem_self = np.zeros((a, dim))
         self.mem_nbr = np.zeros((a, m, dim))
         self.last_seq = np.full((a, m), -1, dtype=np.int64)   # newest event seq applied per slot
@@ -100,6 +103,7 @@ class Controllers:
         self._buf: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # tick -> (p, q)
         self.p = np.zeros((a, dim))
         self.r = np.zeros((a, m, dim))
+        self.delta2 = np.zeros((a, m))
         self.k = -1
         #: False until the first update: a fresh controller (tick 0, or an agent
         #: restarted with no memory) triggers and takes its memories from its sense.
@@ -111,7 +115,8 @@ class Controllers:
         """Store the tick-k sense: own p_i (A, D) and r_ij (A, m, D) (padding rows: 0)."""
         self.k = k
         self.p = np.asarray(p, dtype=float)
-        self.r = np.where(self.mask[..., None], np.asarray(r, dtype=float), 0.0)
+        self.r = np.array(r, dtype=float) if self._m is None else np.where(self.mask[..., None], r, 0.0)
+        self.delta2 = law.sq_norm(self.r)        # δ_ij², used by the trigger and the CBF filter
         q = self.p[:, None, :] + self.r          # p_j(t_k) as agent i sees it
         self._buf[k] = (self.p, q)
         for old in [t for t in self._buf if t <= k - self.params.sense_buffer]:
@@ -120,7 +125,8 @@ class Controllers:
     def trigger(self) -> law.TriggerTest:
         """Evaluate the trigger at the current tick (tick 0: everyone triggers)."""
         k, prm = self.k, self.params
-        test = law.event_distr(self.p, self.r, self.mask, self.dd2, self.mem_self, self.mem_nbr, prm.sigma)
+        test = law.event_distr(self.p, self.r, self._m, self.dd2, self.mem_self, self.mem_nbr, prm.sigma,
+                               delta2=self.delta2)
         if not self.started:
             fired = np.ones(len(self.ids), dtype=bool)
         elif prm.trigger == "periodic":
@@ -163,19 +169,20 @@ class Controllers:
         """Own memories, nominal law and CBF filter for this tick."""
         prm = self.params
         triggered = np.asarray(triggered, dtype=bool)
+        any_trig = bool(triggered.any())
         if not self.started:
             self.init_memories()
             self.started = True
-        elif triggered.any():
+        elif any_trig:
             self.mem_self[triggered] = self.p[triggered]
-        if triggered.any():
-            ub = law.nominal_control(self.mem_self, self.mem_nbr, self.mask, self.dd2, prm.alpha)
+        if any_trig:
+            ub = law.nominal_control(self.mem_self, self.mem_nbr, self._m, self.dd2, prm.alpha)
             self.u_bar[triggered] = ub[triggered]
             self.u[triggered] = ub[triggered]
-        ok = cbf.feasible(self.u, self.r, self.mask, prm.delta_min, prm.gamma, prm.u_max)
+        ok = cbf.feasible(self.u, self.r, self._m, prm.delta_min, prm.gamma, prm.u_max, self.delta2)
         tau2 = ~ok & ~triggered
-        if (~ok).any():
-            rows, bounds = cbf.constraint_rows(self.r, self.mask, prm.delta_min, prm.gamma)
+        if not ok.all():
+            rows, bounds = cbf.constraint_rows(self.r, self._m, prm.delta_min, prm.gamma, self.delta2)
             for a in np.flatnonzero(~ok):
                 deg = self.qps[a].deg
                 self.u[a] = self.qps[a].solve(self.u_bar[a], rows[a, :deg], bounds[a, :deg])

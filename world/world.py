@@ -68,6 +68,7 @@ class World:
         self.mode = mode
         self.phys = Physics(sc)
         self.rec = Recorder(sc, mode)
+        self.rec.formation_error = self.phys.formation_error
         self.rec.a["alive"][:] = False
         self.sense_filter = sense_filter
         self.on_tick = on_tick or (lambda k: None)
@@ -94,6 +95,7 @@ class World:
         self._theta = self.phys.headings()
         self._plist, self._thlist = self._p.tolist(), self._theta.tolist()
         self._handles: list = []
+        self._asked: dict[int, list[int]] = {}          # agent -> the validated neighbour list it last asked for
         self.state_log: list[dict[str, Any]] = []       # agent state changes (tick, agent, state)
         self.timeouts = np.zeros(n, dtype=np.int64)
         self._last_cmd_time = np.full(n, -np.inf)
@@ -110,9 +112,11 @@ class World:
         if q is None or not 0 <= i < self.sc.n:
             return None
         nbrs = q["nbrs"]
-        if not all(isinstance(j, int) and not isinstance(j, bool) and 0 <= j < self.sc.n for j in nbrs):
-            self.dec._reject(key, "field:nbrs")
+        if not all(type(j) is int for j in nbrs) or (
+                nbrs != self._asked.get(i) and not all(0 <= j < self.sc.n for j in nbrs)):
+            self.dec._reject(key, "field:nbrs")      # (agents ask for the same ids every tick: range-checked once)
             return None
+        self._asked[i] = nbrs
         with self._lock:
             p, theta, k, plist, thlist = self._p, self._theta, self.k, self._plist, self._thlist
         if self.sense_filter is None:
@@ -283,8 +287,10 @@ class World:
             self._record_state(k)
 
     def _record_state(self, k: int) -> None:
+        # F(t) is needed now only for the live viewer; otherwise the recorder
+        # computes it after the run (the same function on the same positions).
         p = self._p
-        self.rec.state(k, self.phys.pose, p, self.phys.formation_error(p))
+        self.rec.state(k, self.phys.pose, p, self.phys.formation_error(p) if self.logger is not None else None)
 
     def _commands(self, k: int, cmds: dict[int, dict]) -> tuple[np.ndarray, np.ndarray]:
         """The commands the plant applies at tick k (after cmd faults) and which robots move."""
