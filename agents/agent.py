@@ -85,6 +85,7 @@ class Agent:
         self._received: dict[int, set[int]] = {j: set() for j in self.nbrs}  # every seq ever received
         self._pending: dict[tuple[int, int], int] = {}                       # announced, not yet received
         self._announced = {j: 0 for j in self.nbrs}
+        self._awaited: set[tuple[int, int]] | None = None   # (sender, seq) _wait_events waits for
         self._world_alive = threading.Event()
         self._world_lost = threading.Event()
         self._handles: list = []
@@ -92,7 +93,6 @@ class Agent:
         self._test = None
         self._phase1_tick = -1
         self._first_seq_sync = True
-        self._early: tuple[int, bytes] | None = None   # (tick, cmd) computed in phase 1
 
     # -- callbacks (transport threads) ---------------------------------------
 
@@ -112,7 +112,11 @@ class Agent:
             self._received[j].add(m["seq"])
             self._inbox[j][m["seq"]] = m["k"]
             self._pending.pop((j, m["seq"]), None)
-            self._cond.notify_all()
+            awaited = self._awaited
+            if awaited:
+                awaited.discard((j, m["seq"]))
+                if not awaited:
+                    self._cond.notify_all()     # wake the waiter once, when its last event is in
 
     def _on_world(self, key: str, alive: bool) -> None:
         if alive:
@@ -217,15 +221,18 @@ class Agent:
                     elif max(arr, sent + d) <= k:
                         due.append((j, s))
                 if not due or self._world_lost.is_set():
+                    self._awaited = None
                     return
                 left = deadline - time.monotonic()
                 if left <= 0:
+                    self._awaited = None
                     self.stats.event_wait_timeouts += 1
                     log.warning("agent %d: tick %d: events %s did not arrive in time; going on with stale memory",
                                 self.i, k, due[:4])
                     for key in due:
                         self._pending.pop(key, None)
                     return
+                self._awaited = set(due)
                 self._cond.wait(min(left, 0.05))
 
     def _apply_events(self, k: int) -> None:
@@ -249,7 +256,6 @@ class Agent:
     def phase1(self, k: int, seqs: list) -> bool:
         """Sense, test the trigger, publish event and ready.  Returns False if sensing failed."""
         self.on_tick(k)
-        self._early = None
         if self._first_seq_sync:
             # A restarted agent continues its predecessor's seq numbering, and waits
             # for no event older than its first tick (it takes fresh memories).
@@ -281,14 +287,6 @@ class Agent:
         self._publish_event(fired, k)
         self.t.put(f"ready/{self.i}", msg.encode("ready", i=self.i, k=k, triggered=fired, seq=self.seq))
         self._fired, self._test, self._phase1_tick = fired, test, k
-        if not fired and self._lockstep and self.sc.event_latency == 0:
-            # Without an own trigger ū is held, and the CBF filter needs only this
-            # tick's sense: the command does not depend on the neighbours' events of
-            # this tick (they only set memories, read at the next trigger).  Compute
-            # it now, while the world collects the other agents' readies, and send it
-            # in phase 2 once those events are in — the same numbers, the same order
-            # of messages, less work between clock phase 2 and cmd.
-            self._early = (k, self._command(k))
         return True
 
     def phase2(self, k: int, seqs: list) -> None:
@@ -303,9 +301,7 @@ class Agent:
         if self._dropout:
             self._send_held(k)
             return
-        early, self._early = self._early, None
-        payload = early[1] if early is not None and early[0] == k else self._command(k)
-        self.t.put(f"cmd/{self.i}", payload)
+        self.t.put(f"cmd/{self.i}", self._command(k))
         self.stats.ticks += 1
 
     def _command(self, k: int) -> bytes:

@@ -263,13 +263,16 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
     def on_clock(key, payload):
         clocks.put(msgpack.unpackb(payload))
 
+    need: dict = {}                          # j -> seq the agent waits for (empty: not waiting)
+
     def on_event(key, payload):
         j = msg.sender_of(key, "event/")
         m = msgpack.unpackb(payload)
         with cond:
             if m["seq"] > got.get(j, 0):
                 got[j] = m["seq"]
-            cond.notify_all()
+            if need and all(got[x] >= s for x, s in need.items()):
+                cond.notify_all()            # as the agent: wake once, when the last awaited event is in
 
     def on_world(key, alive):
         if alive:
@@ -314,11 +317,13 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
                 seqs = m["seqs"]
                 deadline = time.monotonic() + timeout
                 with cond:
+                    need.update((j, seqs[j]) for j in nbrs if seqs[j] > got[j])
                     while any(seqs[j] > got[j] for j in nbrs) and not lost.is_set():
                         left = deadline - time.monotonic()
                         if left <= 0:
                             break
-                        cond.wait(left)
+                        cond.wait(min(left, 0.05))
+                    need.clear()
                 t.put(f"cmd/{i}", msg.encode(
                     "cmd", i=i, k=k, u=[0.01 * (d + 1) for d in range(dim)], cmd=[0.1, -0.2], tau1=False,
                     tau2=False, qp=False, u_bar=[0.02 * (d + 1) for d in range(dim)], e=0.001, thr=0.002,
@@ -480,7 +485,7 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
     scenario, which the lockstep emulator reproduces exactly); None: every
     ``every``-th tick.
     """
-    from swarm.launcher import Supervisor, _exists
+    from swarm.launcher import Supervisor, _exists, _open_monitor
     from swarm.transport.zenoh_backend import free_tcp_endpoint
     sets = list(sets)
     sc, _, _ = _shapes(scenario, sets)
@@ -504,14 +509,19 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
         host_extra = ["--pattern", str(pattern)]
     py = [sys.executable, str(Path(__file__).resolve())]
     sup = Supervisor()
-    sampler = None
+    sampler = monitor = monitor_t = None
+    states = []
     timeout_s = timeout_s or (sc.emulator["start_timeout_s"] + (2 * STALL_TICKS + 2) * sc.emulator["phase_timeout_s"]
                               + ticks * 1.0 + 20)
     res: dict = {"runtime": runtime or env.get("SWARM_ZENOH_RUNTIME", "default"), "complete": False}
     try:
         world = sup.start("world", py + ["world"] + common + ["--listen", endpoint, "--ticks", str(ticks),
                                                              "--out", str(out)], env)
-        time.sleep(0.05)
+        # As the launcher does (swarm.launcher.StateMonitor): this process follows the
+        # world's state stream, so the round's state message is delivered, as in the emulator.
+        monitor_t = _open_monitor(run, endpoint)
+        states: list[bytes] = []
+        monitor = monitor_t.subscribe("state", lambda key, payload: states.append(payload))
         host = sup.start("agents", py + ["host"] + common + ["--connect", endpoint] + host_extra, host_env,
                          stdout=subprocess.PIPE)
 
@@ -537,7 +547,12 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
     finally:
         if sampler is not None:
             sampler.stop()
+        if monitor is not None:
+            monitor.close()
+        if monitor_t is not None:
+            monitor_t.close()
         sup.stop_all()
+        res["states_received"] = len(states)
         res["pids"] = sup.all_pids()
         res["left_alive"] = [p for p in sup.all_pids() if _exists(p)]
         try:

@@ -165,19 +165,31 @@ def _open_monitor(run_name: str, endpoint: str, creds: str | None = None):
 
 class StateMonitor:
     """Keeps the world's ``state`` stream, so a run whose world dies still leaves
-    its trajectory behind (:func:`write_world_lost`)."""
+    its trajectory behind (:func:`write_world_lost`).
+
+    The callback only keeps the payload (one list append per tick); the
+    messages are validated and decoded when they are needed (:attr:`poses`),
+    so following a run costs the launcher next to nothing."""
 
     def __init__(self, transport, sc):
         from swarm import messages
         self.sc = sc
         self.dec = messages.Decoder("launcher")
-        self.poses: dict[int, list] = {}
+        self._raw: list[bytes] = []
         self._h = transport.subscribe("state", self._on_state)
 
     def _on_state(self, key: str, payload: bytes) -> None:
-        m = self.dec.decode("state", payload, key)
-        if m is not None and m["n"] == self.sc.n:
-            self.poses[m["k"]] = m["pose"]
+        self._raw.append(payload)
+
+    @property
+    def poses(self) -> dict[int, list]:
+        """tick -> flat pose list of every valid ``state`` message received."""
+        out: dict[int, list] = {}
+        for payload in list(self._raw):
+            m = self.dec.decode("state", payload, "state")
+            if m is not None and m["n"] == self.sc.n:
+                out[m["k"]] = m["pose"]
+        return out
 
     def close(self) -> None:
         self._h.close()
@@ -192,10 +204,14 @@ def write_world_lost(out_dir: Path, sc, monitor: StateMonitor) -> dict:
     rec = Recorder(sc, "lockstep")
     width = phys.pose.shape[1]
     rec.state(0, phys.pose, phys.points(), phys.formation_error(phys.points()))
-    for k in sorted(monitor.poses):
+    from swarm.messages import floats as msg_floats
+    poses = monitor.poses
+    for k in sorted(poses):
         if k + 1 >= sc.ticks:
             break
-        phys.pose = np.asarray(monitor.poses[k], dtype=float).reshape(sc.n, width)
+        if len(poses[k]) != sc.n * width or msg_floats(poses[k]) is None:
+            continue
+        phys.pose = np.asarray(poses[k], dtype=float).reshape(sc.n, width)
         p = phys.points()
         rec.state(k + 1, phys.pose, p, phys.formation_error(p))
     rec.a["alive"][:] = False
