@@ -220,23 +220,39 @@ class CbfQp:
         return u
 
 
+_BOX: dict[int, np.ndarray] = {}
+
+
 def _stack(rows: np.ndarray, bounds: np.ndarray, u_max: float) -> tuple[np.ndarray, np.ndarray]:
     n = rows.shape[1]
-    a = np.vstack([rows, np.eye(n), -np.eye(n)])
-    b = np.concatenate([bounds, np.full(n, u_max), np.full(n, u_max)])
+    box = _BOX.get(n)
+    if box is None:
+        box = _BOX[n] = np.vstack([np.eye(n), -np.eye(n)])
+    a = np.concatenate([rows, box])
+    b = np.concatenate([bounds, np.full(2 * n, u_max)])
     return a, b
 
 
 def _is_feasible(u: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
-    return bool(np.all(a @ u - b <= FEAS_TOL * np.maximum(1.0, np.abs(b))))
+    return bool((a @ u - b <= FEAS_TOL * np.maximum(1.0, np.abs(b))).all())
+
+
+def _residual(basis: list[np.ndarray], a: np.ndarray) -> np.ndarray:
+    """``a`` minus its projections on the orthonormal ``basis`` (Gram–Schmidt, in order)."""
+    r = a.astype(float).copy()
+    for q in basis:
+        r -= (q @ r) * q
+    return r
 
 
 def _independent(rows: list[np.ndarray], a: np.ndarray, tol: float = 1e-9) -> bool:
     """Whether row ``a`` is linearly independent of ``rows`` (Gram–Schmidt residual)."""
-    r = a.astype(float).copy()
-    for q in _orthonormal(rows):
-        r -= (q @ r) * q
-    return float(np.sqrt(r @ r)) > tol * max(1.0, float(np.sqrt(a @ a)))
+    return _independent_of_basis(_orthonormal(rows), a, tol)[0]
+
+
+def _independent_of_basis(basis: list[np.ndarray], a: np.ndarray, tol: float = 1e-9) -> tuple[bool, np.ndarray]:
+    r = _residual(basis, a)
+    return float(np.sqrt(r @ r)) > tol * max(1.0, float(np.sqrt(a @ a))), r
 
 
 def _orthonormal(rows: list[np.ndarray]) -> list[np.ndarray]:
@@ -312,15 +328,20 @@ def refine_active_set(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u
     near = slack >= -1e-7 * np.maximum(1.0, np.abs(b_full))
     order = [int(i) for i in np.argsort(-dual, kind="stable") if dual[i] > 1e-9 * scale or near[i]]
     chosen: list[int] = []
+    basis: list[np.ndarray] = []           # orthonormal basis of the chosen rows (as _orthonormal builds it)
     for i in order:
         if len(chosen) == n:
             break
-        if _independent([a_full[c] for c in chosen], a_full[i]):
+        ok, r = _independent_of_basis(basis, a_full[i])
+        if ok:
             chosen.append(i)
+            nrm = float(np.sqrt(r @ r))
+            if nrm > 0:
+                basis.append(r / nrm)
     res = _project_on(u_bar, a_full[chosen], b_full[chosen])
     if res is not None:
         cand, lam = res
-        if np.all(lam >= -1e-12) and _is_feasible(cand, a_full, b_full):
+        if (lam >= -1e-12).all() and _is_feasible(cand, a_full, b_full):
             return cand
     xc = np.clip(x, -u_max, u_max)
     if _is_feasible(xc, a_full, b_full):

@@ -35,11 +35,13 @@ import msgpack
 VERSION = 1
 log = logging.getLogger("swarm.messages")
 
-_INT = (int,)
-_NUM = (int, float)
-_LIST = (list,)
-_BOOL = (bool,)
-_DICT = (dict,)
+# Allowed exact types per field (msgpack decodes to exact builtins, so ``type(v)
+# in allowed`` is the whole test, and bool is not an int here).
+_INT = frozenset({int})
+_NUM = frozenset({int, float})
+_LIST = frozenset({list})
+_BOOL = frozenset({bool})
+_DICT = frozenset({dict})
 
 SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
     "clock": {"k": _INT, "t": _NUM, "phase": _INT, "seqs": _LIST, "end": _BOOL},
@@ -63,15 +65,15 @@ def encode(kind: str, **fields: Any) -> bytes:
     return msgpack.packb({"v": VERSION, "type": kind, **fields}, use_bin_type=True)
 
 
-def _valid_field(value: Any, types: tuple[type, ...]) -> bool:
-    # msgpack decodes to exact builtin types, so exact type tests suffice (and
-    # exclude bool from int without a second test).
-    t = type(value)
-    if types is _INT:
-        return t is int
-    if types is _NUM:
-        return t is float or t is int
-    return t in types
+#: Per type: the (field, allowed types) pairs a decoder checks, in schema order.
+_CHECKS: dict[str, tuple[tuple[str, frozenset], ...]] = {k: tuple(v.items()) for k, v in SCHEMAS.items()}
+
+
+class _Missing:
+    pass
+
+
+_MISSING = _Missing()
 
 
 class Decoder:
@@ -115,8 +117,9 @@ class Decoder:
         if msg.get("type") != kind:
             self._reject(key, "type")
             return None
-        for field, types in SCHEMAS[kind].items():
-            if field not in msg or not _valid_field(msg[field], types):
+        get = msg.get
+        for field, types in _CHECKS[kind]:
+            if type(get(field, _MISSING)) not in types:
                 self._reject(key, f"field:{field}")
                 return None
         if sender is not None and msg.get("i") != sender:
