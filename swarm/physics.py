@@ -62,26 +62,43 @@ class Physics:
 
     # -- stepping -------------------------------------------------------------
 
-    def step(self, u_or_cmd: np.ndarray, moving: np.ndarray | None = None) -> np.ndarray:
+    def step(self, u_or_cmd: np.ndarray, moving: np.ndarray | None = None, tally: bool = True) -> np.ndarray:
         """Tally this tick's violations and integrate one step.
 
         ``u_or_cmd``: unicycle commands (v, ω) (N, 2) or SI velocities (N, D).
         ``moving``: robots that move (others hold still: dead or timed-out agents).
-        Returns the applied command after clipping.
+        ``tally = False``: count the violations later, with :meth:`tally` (the
+        world does it off the critical path of its lockstep round); the counts
+        are the same.  Returns the applied command after clipping.
         """
         sc = self.sc
         if moving is not None:
             u_or_cmd = np.where(moving[:, None], u_or_cmd, 0.0)
+        self.tally()
         centres = self.pose[:, :2] if sc.unicycle else self.pose
-        boundary = plant.boundary_violations(centres, sc.arena)
-        collision = plant.collision_violations(centres, sc.robot.footprint_radius_m)
         if sc.unicycle:
             applied, saturated = plant.clip_wheels(u_or_cmd, sc.robot)
             self.pose = plant.unicycle_step(self.pose, applied, sc.dt)
         else:
             applied = u_or_cmd
-            saturated = np.zeros(sc.n, dtype=bool)
+            saturated = None
             self.pose = plant.single_integrator_step(self.pose, applied, sc.dt)
-        self.violations.add(boundary, collision, saturated)
+        self._untallied = (centres, saturated)
+        if tally:
+            self.tally()
         self.k += 1
         return applied
+
+    _untallied: tuple | None = None
+
+    def tally(self) -> None:
+        """Count the violations of the last step (if :meth:`step` left them)."""
+        if self._untallied is None:
+            return
+        centres, saturated = self._untallied
+        self._untallied = None
+        sc = self.sc
+        boundary = plant.boundary_violations(centres, sc.arena)
+        collision = plant.collision_violations(centres, sc.robot.footprint_radius_m)
+        self.violations.add(boundary, collision,
+                            np.zeros(sc.n, dtype=bool) if saturated is None else saturated)

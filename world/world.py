@@ -326,7 +326,7 @@ class World:
         return self._commands(k, cmds)
 
     def _step(self, k: int, vec: np.ndarray, moving: np.ndarray, post: bool = True) -> None:
-        applied = self.phys.step(vec, moving)
+        applied = self.phys.step(vec, moving, tally=post)   # lockstep: violations counted off the critical path
         if self.sc.unicycle:
             self.rec.a["cmd"][k] = applied
         if post:
@@ -359,6 +359,7 @@ class World:
         """While the agents work (off the critical path of the round): record the
         previous tick's controls, publish and log it, record tick k's state."""
         self._flush(pending)
+        self.phys.tally()
         self._record_state(k)
         return None
 
@@ -492,6 +493,7 @@ class World:
                 self.rec.extra.update(self.extra_summary())
             except Exception as exc:
                 log.warning("extra summary failed: %s", exc)
+        self.phys.tally()
         s = self.rec.write(self.out, complete=complete, violations=self.phys.violations,
                            qp=_QpCounts(self.qp_counts))
         if self.logger is not None:
