@@ -17,6 +17,7 @@ tick k are applied at tick k + d.  Realtime: its own loop at 1/dt.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -311,10 +312,11 @@ class Agent:
         cmd = si_to_unicycle(out.u, np.array([self._theta]), self.sc.robot.l_m)[0] if self.sc.unicycle else np.zeros(2)
         test = self._test
         st = self.ctl.qp_stats
+        thr = float(test.threshold[0])
         return msg.encode(
             "cmd", i=self.i, k=k, u=u.tolist(), cmd=cmd.tolist(), tau1=bool(out.tau1[0]), tau2=bool(out.tau2[0]),
             qp=bool(out.qp_active[0]), u_bar=self.ctl.u_bar[0].tolist(), e=float(test.e_norm[0]),
-            thr=float(test.threshold[0]) if np.isfinite(test.threshold[0]) else -1.0, lhs=float(test.lhs[0]),
+            thr=thr if math.isfinite(thr) else -1.0, lhs=float(test.lhs[0]),
             period_s=self._period, qps=st.solves, qpf=st.fallbacks, qpi=st.infeasible)
 
     def _send_held(self, k: int) -> None:

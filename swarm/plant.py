@@ -33,9 +33,11 @@ def si_to_unicycle(u: np.ndarray, theta: np.ndarray, l_m: float) -> np.ndarray:
     unicycle commands (v, ω) (N, 2) by the near-identity diffeomorphism."""
     c = np.cos(theta)
     s = np.sin(theta)
-    v = c * u[:, 0] + s * u[:, 1]
-    w = (1.0 / l_m) * (-s * u[:, 0] + c * u[:, 1])
-    return np.stack([v, w], axis=1)
+    ux, uy = u[:, 0], u[:, 1]
+    out = np.empty((len(u), 2))
+    out[:, 0] = c * ux + s * uy
+    out[:, 1] = (1.0 / l_m) * (-s * ux + c * uy)
+    return out
 
 
 def clip_wheels(cmd: np.ndarray, prm: UnicycleParams) -> tuple[np.ndarray, np.ndarray]:

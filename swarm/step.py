@@ -132,7 +132,7 @@ class Controllers:
         elif prm.trigger == "periodic":
             fired = np.full(len(self.ids), k % prm.period_ticks == 0)
         else:
-            fired = test.triggered
+            return test                     # the distributed trigger decides
         return law.TriggerTest(triggered=fired, lhs=test.lhs, threshold=test.threshold,
                                e_norm=test.e_norm, beta=test.beta, z_norm=test.z_norm)
 

@@ -95,6 +95,7 @@ class World:
         self._theta = self.phys.headings()
         self._plist, self._thlist = self._p.tolist(), self._theta.tolist()
         self._handles: list = []
+        self._backlog: list[tuple[int, dict]] = []     # (tick, cmds) whose telemetry is still to record
         self._asked: dict[int, list[int]] = {}          # agent -> the validated neighbour list it last asked for
         self.state_log: list[dict[str, Any]] = []       # agent state changes (tick, agent, state)
         self.timeouts = np.zeros(n, dtype=np.int64)
@@ -365,9 +366,20 @@ class World:
 
     def _flush(self, pending: tuple[int, dict] | None, post: bool = True) -> None:
         if pending is not None:
-            self._record_control(*pending)
+            if self.logger is None:
+                # Nobody looks before the run ends: record in batches (warm caches, bounded memory).
+                self._backlog.append(pending)
+                if len(self._backlog) >= 32:
+                    self._record_backlog()
+            else:
+                self._record_control(*pending)   # the live viewer shows this tick now
             if post:
                 self._post(pending[0])
+
+    def _record_backlog(self) -> None:
+        for k, cmds in self._backlog:
+            self._record_control(k, cmds)
+        self._backlog.clear()
 
     def run_lockstep(self, ticks: int | None = None) -> None:
         K = self.sc.ticks if ticks is None else ticks
@@ -494,6 +506,7 @@ class World:
             except Exception as exc:
                 log.warning("extra summary failed: %s", exc)
         self.phys.tally()
+        self._record_backlog()
         s = self.rec.write(self.out, complete=complete, violations=self.phys.violations,
                            qp=_QpCounts(self.qp_counts))
         if self.logger is not None:
