@@ -222,6 +222,7 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
     from swarm import faults_runtime
     import swarm.transport.zenoh_backend  # noqa: F401  (imports zenoh lazily)
     plan = faults_runtime.load_plan(sc, faults_file, fault_specs)   # likewise loaded once
+    _warm_controller(sc)
     # Never import zenoh itself before forking: a child forked from a process
     # that has loaded zenoh's native module loses messages and stalls (measured
     # with eclipse-zenoh 1.10.2); each child imports it after the fork.
@@ -230,6 +231,18 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
         return agent_main(scenario, sets, agent_id=i, run=run, connect=connect, mode=mode, seed=seed,
                           faults_file=faults_file, fault_specs=fault_specs, sc=sc, plan=plan, creds=creds)
     return fork_and_wait(ids, child)
+
+
+def _warm_controller(sc) -> None:
+    """Load OSQP's extension and solve one CBF QP in the host, so the children
+    share those pages instead of each loading them at its first QP."""
+    try:
+        import numpy as np
+        from swarm.cbf import CbfQp
+        qp = CbfQp(sc.dim, 1, sc.u_max)
+        qp.solve(np.full(sc.dim, sc.u_max), np.eye(1, sc.dim), np.array([-0.5 * sc.u_max]))
+    except Exception as exc:  # pragma: no cover - the children load it themselves then
+        log.debug("could not warm the controller: %s", exc)
 
 
 def fork_and_wait(ids, child, label: str = "agent") -> int:
