@@ -1,0 +1,179 @@
+"""The lockstep speed-ups keep the numbers: every shortcut is checked against
+the plain computation it replaces (same bits), and the waits still wake."""
+
+from __future__ import annotations
+
+import threading
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from swarm import law, messages as msg, scenario
+from swarm.physics import Physics
+from swarm.recorder import Recorder
+
+
+def _load(name, sets=()):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", scenario.ScenarioWarning)
+        return scenario.load(name, list(sets))
+
+
+def _loop_sum(prod):
+    acc = prod[..., 0]
+    for d in range(1, prod.shape[-1]):
+        acc = acc + prod[..., d]
+    return acc
+
+
+@settings(max_examples=60, deadline=None)
+@given(a=st.integers(1, 40), m=st.integers(1, 14), d=st.integers(1, 3), seed=st.integers(0, 2**31 - 1),
+       scale=st.floats(-6, 6))
+def test_accumulate_paths_give_the_loops_bits(a, m, d, seed, scale):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(a, m, d)) * 10.0 ** scale
+    y = rng.normal(size=(a, m, d))
+    mask = rng.random((a, m)) < 0.8
+    # component sums: accumulate (small arrays) and the explicit loop (large) agree
+    assert np.array_equal(law.sq_norm(x), _loop_sum(x * x))
+    assert np.array_equal(law.dot(x, y), _loop_sum(x * y))
+    # slot sums: one accumulate equals the slot-by-slot loop
+    xm = np.where(mask[..., None], x, 0.0)
+    acc = xm[:, 0].copy()
+    for s in range(1, m):
+        acc = acc + xm[:, s]
+    assert np.array_equal(law.slot_sum(x, mask), acc)
+    # no mask means every slot: the same bits as an all-true mask
+    full = np.ones((a, m), dtype=bool)
+    assert np.array_equal(law.slot_sum(x, None), law.slot_sum(x, full))
+
+
+def test_large_batches_take_the_loop_path_and_agree():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(200, 20, 3))
+    assert x[..., 0].size * 3 > law._ACCUMULATE_MAX
+    small = np.concatenate([law.sq_norm(x[i:i + 1]) for i in range(200)])
+    assert np.array_equal(law.sq_norm(x), small)
+
+
+def test_event_distr_without_mask_equals_all_true_mask():
+    rng = np.random.default_rng(7)
+    p = rng.normal(size=(1, 2))
+    r = rng.normal(size=(1, 5, 2))
+    dd2 = rng.random((1, 5))
+    ms, mn = p + 0.01, p[:, None, :] + r + 0.02
+    a = law.event_distr(p, r, np.ones((1, 5), dtype=bool), dd2, ms, mn, 0.5)
+    b = law.event_distr(p, r, None, dd2, ms, mn, 0.5, delta2=law.sq_norm(r))
+    for f in ("triggered", "lhs", "threshold", "e_norm", "beta", "z_norm"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+
+
+def test_deferred_tally_counts_the_same():
+    sc = _load("paper-cycle")
+    rng = np.random.default_rng(1)
+    now, later = Physics(sc), Physics(sc)
+    for _ in range(60):
+        cmd = rng.normal(size=(sc.n, 2)) * 0.3
+        moving = rng.random(sc.n) < 0.9
+        a = now.step(cmd, moving)
+        b = later.step(cmd, moving, tally=False)
+        assert np.array_equal(a, b)
+    later.tally()
+    later.tally()                      # a second call counts nothing twice
+    assert now.violations.to_dict() == later.violations.to_dict()
+    assert np.array_equal(now.pose, later.pose)
+
+
+def test_recorder_computes_deferred_metrics_as_immediate_ones():
+    sc = _load("paper-complete", ["ticks=20"])
+    phys = Physics(sc)
+    a, b = Recorder(sc, "lockstep"), Recorder(sc, "lockstep")
+    b.formation_error = phys.formation_error
+    rng = np.random.default_rng(2)
+    for k in range(20):
+        p = phys.points() + rng.normal(size=(sc.n, 2)) * 0.1
+        a.state(k, phys.pose, p, phys.formation_error(p))
+        b.state(k, phys.pose, p, None)
+    assert b._due                       # not computed yet
+    ta, tb = a.arrays(), b.arrays()
+    assert np.array_equal(ta["F"], tb["F"]) and np.array_equal(ta["min_dist"], tb["min_dist"])
+    assert not b._due
+
+
+def test_decoder_type_tables_still_reject_bools_floats_and_missing():
+    d = msg.Decoder("t")
+    good = msg.encode("ready", i=1, k=3, triggered=True, seq=2)
+    assert d.decode("ready", good, "ready/1", sender=1) is not None
+    import msgpack
+    for bad in ({"k": True}, {"k": 3.0}, {"seq": None}, {"triggered": 1}):
+        m = {"v": msg.VERSION, "type": "ready", "i": 1, "k": 3, "triggered": True, "seq": 2, **bad}
+        assert d.decode("ready", msgpack.packb(m), "ready/1", sender=1) is None
+    m = {"v": msg.VERSION, "type": "ready", "i": 1, "k": 3, "triggered": True}
+    assert d.decode("ready", msgpack.packb(m), "ready/1", sender=1) is None
+    assert d.rejected["field:seq"] == 2 and d.rejected["field:k"] == 2
+
+
+class _NullTransport:
+    run = "t"
+
+    def put(self, key, payload):
+        pass
+
+
+def test_agent_wakes_once_when_the_last_awaited_event_is_in():
+    from agents.agent import Agent
+    sc = _load("paper-complete")
+    ag = Agent(sc, 0, _NullTransport())
+    j1, j2 = ag.nbrs[0], ag.nbrs[1]
+    ag._note_announced([0, 1, 1, 0, 0, 0], 4)       # agents 1 and 2 announced seq 1 at tick 4
+    woke = []
+
+    def waiter():
+        ag._wait_events(4)
+        woke.append(True)
+    th = threading.Thread(target=waiter)
+    th.start()
+    for _ in range(200):
+        if ag._awaited:
+            break
+        threading.Event().wait(0.005)
+    assert ag._awaited == {(j1, 1), (j2, 1)}
+    ag._on_event(f"event/{j1}", msg.encode("event", i=j1, seq=1, k=4))
+    assert ag._awaited == {(j2, 1)}
+    ag._on_event(f"event/{j2}", msg.encode("event", i=j2, seq=1, k=4))
+    th.join(2.0)
+    assert woke == [True] and not th.is_alive()
+    assert ag._awaited is None and not ag._pending
+
+
+def test_state_monitor_decodes_lazily_and_skips_malformed(tmp_path):
+    from swarm.launcher import StateMonitor, write_world_lost
+    sc = _load("paper-complete", ["ticks=10"])
+
+    class T:
+        def subscribe(self, key, cb):
+            self.cb = cb
+            return type("H", (), {"close": lambda self: None})()
+    t = T()
+    mon = StateMonitor(t, sc)
+    pose = Physics(sc).pose.ravel().tolist()
+    t.cb("state", msg.encode("state", k=0, t=0.0, n=sc.n, pose=pose))
+    t.cb("state", msg.encode("state", k=1, t=0.03, n=sc.n, pose=pose[:-1]))   # wrong length
+    t.cb("state", b"\xc1garbage")
+    assert sorted(mon.poses) == [0, 1]
+    assert mon.dec.rejected["malformed"] == 1
+    s = write_world_lost(tmp_path, sc, mon)
+    assert s["world_lost"] is True and s["ticks"] == 2     # tick 0 and the state after it
+
+
+def test_world_reports_lockstep_timing(tmp_path):
+    from test_emulator import run_in_memory
+    sc = _load("small-triangle", ["ticks=30"])
+    s, _ = run_in_memory(sc, tmp_path)
+    lt = s["lockstep_timing"]
+    assert lt["ticks"] == 30
+    for part in ("phase1", "phase2", "world"):
+        assert lt[f"{part}_ms_p50"] > 0 and lt[f"{part}_ms_p90"] >= lt[f"{part}_ms_p50"]
