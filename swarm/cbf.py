@@ -316,7 +316,8 @@ def refine_active_set(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u
     active (largest multiplier first, keeping only linearly independent ones,
     so a degenerate vertex still works) are held as equalities,
     u = ū − Aᵀ(AAᵀ)⁻¹(Aū − b).  The result is kept if it is feasible with
-    non-negative multipliers; else OSQP's ``x`` if *it* is feasible to
+    non-negative multipliers (or, when a nearly active constraint does not bind,
+    on the largest subset of them that gives such a point); else OSQP's ``x`` if *it* is feasible to
     :data:`FEAS_TOL`; else ``None`` (the caller solves exactly).
     """
     a_full, b_full = _stack(rows, bounds, u_max)
@@ -338,11 +339,16 @@ def refine_active_set(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u
             nrm = float(np.sqrt(r @ r))
             if nrm > 0:
                 basis.append(r / nrm)
-    res = _project_on(u_bar, a_full[chosen], b_full[chosen])
-    if res is not None:
-        cand, lam = res
-        if (lam >= -1e-12).all() and _is_feasible(cand, a_full, b_full):
-            return cand
+    # The KKT point is on ``chosen`` or, when a nearly active constraint turns out
+    # not to bind (a negative multiplier), on one of its subsets (largest first).
+    from itertools import combinations
+    for size in range(len(chosen), -1, -1):
+        for sub in combinations(chosen, size):
+            res = _project_on(u_bar, a_full[list(sub)], b_full[list(sub)])
+            if res is not None:
+                cand, lam = res
+                if (lam >= -1e-12).all() and _is_feasible(cand, a_full, b_full):
+                    return cand
     xc = np.clip(x, -u_max, u_max)
     if _is_feasible(xc, a_full, b_full):
         return xc
