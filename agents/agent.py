@@ -83,6 +83,7 @@ class Agent:
         self._clock: "queue.SimpleQueue[dict | None]" = queue.SimpleQueue()
         self._cond = threading.Condition()
         self._inbox: dict[int, dict[int, int]] = {j: {} for j in self.nbrs}   # j -> seq -> tick
+        self._inbox_n = 0                                                     # entries in _inbox
         self._received: dict[int, set[int]] = {j: set() for j in self.nbrs}  # every seq ever received
         self._pending: dict[tuple[int, int], int] = {}                       # announced, not yet received
         self._announced = {j: 0 for j in self.nbrs}
@@ -112,6 +113,7 @@ class Agent:
                 return                  # a duplicate: applied once
             self._received[j].add(m["seq"])
             self._inbox[j][m["seq"]] = m["k"]
+            self._inbox_n += 1
             self._pending.pop((j, m["seq"]), None)
             awaited = self._awaited
             if awaited:
@@ -198,14 +200,17 @@ class Agent:
 
     def _note_announced(self, seqs: list, k: int) -> None:
         """Record events the clock announces (sender j, seq s, sent at tick k)."""
+        ann, received, pending, n = self._announced, self._received, self._pending, len(seqs)
         with self._cond:
             for j in self.nbrs:
-                s = seqs[j] if j < len(seqs) and isinstance(seqs[j], int) else 0
-                for new in range(self._announced[j] + 1, s + 1):
-                    if new not in self._received[j]:
-                        self._pending[(j, new)] = k
-                if s > self._announced[j]:
-                    self._announced[j] = s
+                s = seqs[j] if j < n else 0
+                a = ann[j]
+                if type(s) is not int or s <= a:
+                    continue                     # nothing new from j (or not a seq)
+                for new in range(a + 1, s + 1):
+                    if new not in received[j]:
+                        pending[(j, new)] = k
+                ann[j] = s
 
     def _wait_events(self, k: int) -> None:
         """Wait (bounded) for the announced events due by tick k."""
@@ -240,9 +245,12 @@ class Agent:
         """Apply received events whose tick + latency ≤ k, oldest first."""
         d = self.sc.event_latency
         with self._cond:
+            if not self._inbox_n:
+                return
             items = [(j, s, t) for j, box in self._inbox.items() for s, t in box.items() if t + d <= k]
             for j, s, _ in items:
                 del self._inbox[j][s]
+            self._inbox_n -= len(items)
         for j, s, t in sorted(items, key=lambda x: (x[1], x[0])):
             if self.ctl.apply_events(0, j, s, t):
                 self.stats.events_applied += 1
