@@ -32,6 +32,8 @@ from swarm.step import ControlParams, Controllers
 
 log = logging.getLogger("swarm.agent")
 
+_NUMBER = frozenset({int, float})
+
 #: ``arrival_tick(sender, seq, sent_tick) -> tick or None``: when the fault plan
 #: lets event (sender, seq) reach this agent (None: never).  No faults: sent_tick.
 ArrivalOracle = Callable[[int, int, int], "int | None"]
@@ -77,6 +79,7 @@ class Agent:
         self._dropout = False
         self._theta = float(sc.initial_pose[i, 2]) if sc.unicycle else 0.0
         self._last_r: dict[int, list[float]] = {}     # slot -> last seen r_ij (range limits)
+        self._last_full: list | None = None           # the last reply's rows when all were seen
         self.dec = msg.Decoder(f"agent {i}")
         self.stats = AgentStats()
         self.seq = 0
@@ -176,12 +179,26 @@ class Agent:
         """(p_i, θ_i, r) from a decoded sense reply; None (counted) if malformed,
         or if a neighbour out of range has never been seen (``_unseen``)."""
         self._unseen = False
-        p = msg.floats(m["p"], self.sc.dim)
+        dim, deg = self.sc.dim, len(self.nbrs)
+        p = msg.floats(m["p"], dim)
         rows = m["r"]
-        if p is None or not isinstance(rows, list) or len(rows) != len(self.nbrs):
+        if p is None or type(rows) is not list or len(rows) != deg:
             self.dec._reject(f"sense/{self.i}", "shape")
             return None
-        r = [None if row is None else msg.floats(row, self.sc.dim) for row in rows]
+        if None not in rows:
+            # Every neighbour seen (the usual case): validate and convert in one go.
+            if all(type(row) is list and len(row) == dim and all(type(v) in _NUMBER for v in row)
+                   for row in rows):
+                r_arr = np.array(rows, dtype=float).reshape(deg, dim)
+                if np.isfinite(r_arr).all():
+                    self._last_full = rows          # last seen rows (for a later range limit)
+                    return np.array(p), float(m["theta"]), r_arr
+            self.dec._reject(f"sense/{self.i}", "shape")
+            return None
+        if self._last_full is not None:
+            self._last_r.update(enumerate(self._last_full))
+            self._last_full = None
+        r = [None if row is None else msg.floats(row, dim) for row in rows]
         if any(x is None and row is not None for x, row in zip(r, rows)):
             self.dec._reject(f"sense/{self.i}", "shape")
             return None

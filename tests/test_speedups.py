@@ -177,3 +177,20 @@ def test_world_reports_lockstep_timing(tmp_path):
     assert lt["ticks"] == 30
     for part in ("phase1", "phase2", "world"):
         assert lt[f"{part}_ms_p50"] > 0 and lt[f"{part}_ms_p90"] >= lt[f"{part}_ms_p50"]
+
+
+def test_sense_parsing_fast_path_validates_and_keeps_last_seen_rows():
+    from agents.agent import Agent
+    sc = _load("paper-sphere-200")
+    ag = Agent(sc, 0, _NullTransport())
+    deg = len(ag.nbrs)
+    rows = [[0.1 * j, 0.2, -0.3] for j in range(deg)]
+    m = msg.Decoder().decode("sense", msg.encode("sense", i=0, k=1, p=[0.1, 0.2, 0.3], theta=0.0, r=rows), "", 0)
+    p, theta, r = ag._parse_sense(m)
+    assert r.shape == (deg, 3) and np.array_equal(r, np.array(rows)) and np.array_equal(p, [0.1, 0.2, 0.3])
+    for bad_row in ([0.1, True, 0.3], [0.1, 0.2], [0.1, float("nan"), 0.2], "x", [0.1, None, 0.2]):
+        assert ag._parse_sense(dict(m, r=[bad_row] + rows[1:])) is None
+    assert ag.dec.rejected["shape"] == 5
+    # a neighbour out of range after full replies: its last seen row is kept
+    out = ag._parse_sense(dict(m, r=[None] + rows[1:]))
+    assert out is not None and np.array_equal(out[2][0], rows[0]) and ag.stats.out_of_range == 1
