@@ -483,10 +483,13 @@ class World:
             self._clock(self.k, 0, end=True)
         except Exception as exc:
             log.warning("could not announce the end of the run: %s", exc)
-        deadline = time.monotonic() + 2.0     # collect the agents' end-of-run reports
+        # Collect the end-of-run reports of every agent alive at the end. (Not only
+        # of those still alive now: an agent exits right after reporting, and its
+        # token's disappearance can overtake its report.)
+        deadline = time.monotonic() + 2.0
         with self._lock:
-            while time.monotonic() < deadline and not all(self.agent_reports.get(i) for i in
-                                                          np.flatnonzero(self.alive)):
+            expected = np.flatnonzero(self.alive).tolist()
+            while time.monotonic() < deadline and not all(self.agent_reports.get(i) for i in expected):
                 self._lock.wait(0.05)
             reports = dict(self.agent_reports)
         from swarm.transport.faulty import FaultCounters
