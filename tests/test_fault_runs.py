@@ -218,6 +218,7 @@ def test_sense_and_cmd_faults_on_real_processes(tmp_path, spec):
                           run_name=f"sc-{abs(hash(spec)) % 10**6}-{os.getpid()}", no_recording=True, quiet=True)
     assert code == 0 and s["complete"] and sum(s["agents"]["timeouts"]) == 0
     assert s["min_distance"] >= 0.35 - 1e-3
+    assert sorted(s["agent_reports"]) == [str(i) for i in range(6)]   # every agent's end-of-run report
     if spec == "drop sense 0.2":
         n = sum(r["agent"]["sense_dropouts"] for r in s["agent_reports"].values())
         assert abs(n / (6 * 299) - 0.2) < 0.06           # tick 0 aside, ~20 % of senses lost
