@@ -32,8 +32,6 @@ from swarm.step import ControlParams, Controllers
 
 log = logging.getLogger("swarm.agent")
 
-_NUMBER = frozenset({int, float})
-
 #: ``arrival_tick(sender, seq, sent_tick) -> tick or None``: when the fault plan
 #: lets event (sender, seq) reach this agent (None: never).  No faults: sent_tick.
 ArrivalOracle = Callable[[int, int, int], "int | None"]
@@ -86,7 +84,6 @@ class Agent:
         self._clock: "queue.SimpleQueue[dict | None]" = queue.SimpleQueue()
         self._cond = threading.Condition()
         self._inbox: dict[int, dict[int, int]] = {j: {} for j in self.nbrs}   # j -> seq -> tick
-        self._inbox_n = 0                                                     # entries in _inbox
         self._received: dict[int, set[int]] = {j: set() for j in self.nbrs}  # every seq ever received
         self._pending: dict[tuple[int, int], int] = {}                       # announced, not yet received
         self._announced = {j: 0 for j in self.nbrs}
@@ -116,7 +113,6 @@ class Agent:
                 return                  # a duplicate: applied once
             self._received[j].add(m["seq"])
             self._inbox[j][m["seq"]] = m["k"]
-            self._inbox_n += 1
             self._pending.pop((j, m["seq"]), None)
             awaited = self._awaited
             if awaited:
@@ -187,14 +183,12 @@ class Agent:
             return None
         if None not in rows:
             # Every neighbour seen (the usual case): validate and convert in one go.
-            if all(type(row) is list and len(row) == dim and all(type(v) in _NUMBER for v in row)
-                   for row in rows):
-                r_arr = np.array(rows, dtype=float).reshape(deg, dim)
-                if np.isfinite(r_arr).all():
-                    self._last_full = rows          # last seen rows (for a later range limit)
-                    return np.array(p), float(m["theta"]), r_arr
-            self.dec._reject(f"sense/{self.i}", "shape")
-            return None
+            r_arr = msg.float_rows(rows, dim)
+            if r_arr is None:
+                self.dec._reject(f"sense/{self.i}", "shape")
+                return None
+            self._last_full = rows                  # last seen rows (for a later range limit)
+            return np.array(p), float(m["theta"]), r_arr
         if self._last_full is not None:
             self._last_r.update(enumerate(self._last_full))
             self._last_full = None
@@ -262,12 +256,9 @@ class Agent:
         """Apply received events whose tick + latency ≤ k, oldest first."""
         d = self.sc.event_latency
         with self._cond:
-            if not self._inbox_n:
-                return
             items = [(j, s, t) for j, box in self._inbox.items() for s, t in box.items() if t + d <= k]
             for j, s, _ in items:
                 del self._inbox[j][s]
-            self._inbox_n -= len(items)
         for j, s, t in sorted(items, key=lambda x: (x[1], x[0])):
             if self.ctl.apply_events(0, j, s, t):
                 self.stats.events_applied += 1

@@ -225,8 +225,8 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
         durations.sort()
         q = lambda f: durations[min(len(durations) - 1, int(f * len(durations)))] * 1e3  # noqa: E731
         result.update(tick_ms_p50=q(0.5), tick_ms_p90=q(0.9), tick_ms_max=durations[-1] * 1e3)
-        from world.world import timing_summary
-        result["lockstep_timing"] = timing_summary(stamps)
+        from swarm.metrics import lockstep_timing
+        result["lockstep_timing"] = lockstep_timing(stamps)
     except KeyboardInterrupt:
         code = 130
     finally:
@@ -349,13 +349,6 @@ def host_main(scenario: str, sets: list[str], *, run: str, connect: str, every: 
     fires = read_pattern(pattern)
     if fires is not None and len(fires) != sc.n:
         raise ValueError(f"pattern {pattern}: {len(fires)} agents, scenario has {sc.n}")
-    if os.environ.get("SWARM_FLOOR_PRELOAD_SO") == "1":  # experiment knob: map zenoh's .so (no import) pre-fork
-        import ctypes
-        import importlib.util
-        spec = importlib.util.find_spec("zenoh")          # locates the package without importing it
-        so = Path(spec.origin).with_name("zenoh.abi3.so") if spec and spec.origin else None
-        if so is not None and so.exists():
-            ctypes.CDLL(str(so))
     if os.environ.get("SWARM_FLOOR_GC_FREEZE") == "1":   # experiment knob: keep the heap shared after fork
         import gc
         gc.collect()
@@ -510,7 +503,7 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
     py = [sys.executable, str(Path(__file__).resolve())]
     sup = Supervisor()
     sampler = monitor = monitor_t = None
-    states = []
+    states: list[bytes] = []              # the state stream, as the launcher keeps it
     timeout_s = timeout_s or (sc.emulator["start_timeout_s"] + (2 * STALL_TICKS + 2) * sc.emulator["phase_timeout_s"]
                               + ticks * 1.0 + 20)
     res: dict = {"runtime": runtime or env.get("SWARM_ZENOH_RUNTIME", "default"), "complete": False}
@@ -520,7 +513,6 @@ def run_floor(scenario: str, sets: list[str] = (), *, ticks: int, every: int = E
         # As the launcher does (swarm.launcher.StateMonitor): this process follows the
         # world's state stream, so the round's state message is delivered, as in the emulator.
         monitor_t = _open_monitor(run, endpoint)
-        states: list[bytes] = []
         monitor = monitor_t.subscribe("state", lambda key, payload: states.append(payload))
         host = sup.start("agents", py + ["host"] + common + ["--connect", endpoint] + host_extra, host_env,
                          stdout=subprocess.PIPE)

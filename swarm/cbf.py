@@ -25,6 +25,7 @@ import importlib.util
 import sys
 import threading
 import types
+from itertools import combinations
 from dataclasses import dataclass
 
 import numpy as np
@@ -289,7 +290,6 @@ def exact_projection(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u_
     Used only when OSQP fails (counted as a fallback): at most a few thousand
     D×D solves.  Returns None when the constraints admit no input.
     """
-    from itertools import combinations
     a, b = _stack(rows, bounds, u_max)
     n = len(u_bar)
     for size in range(0, n + 1):
@@ -341,7 +341,6 @@ def refine_active_set(u_bar: np.ndarray, rows: np.ndarray, bounds: np.ndarray, u
                 basis.append(r / nrm)
     # The KKT point is on ``chosen`` or, when a nearly active constraint turns out
     # not to bind (a negative multiplier), on one of its subsets (largest first).
-    from itertools import combinations
     for size in range(len(chosen), -1, -1):
         for sub in combinations(chosen, size):
             res = _project_on(u_bar, a_full[list(sub)], b_full[list(sub)])

@@ -58,13 +58,14 @@ def open_transport(run: str, *, connect: list[str] = (), listen: list[str] = (),
     from swarm.launcher import wants_compact
     from swarm.transport.zenoh_backend import ZenohTransport, apply_zenoh_runtime_env
     role = role or ("router" if router else "client")
-    if wants_compact(role):
+    compact = wants_compact(role)
+    if compact:
         apply_zenoh_runtime_env()
     user, password = credentials(creds)
     mode = "router" if router else "client"
     return ZenohTransport(run, mode=mode, connect=list(connect), listen=list(listen), user=user,
                           password=password, open_timeout_s=open_timeout_s,
-                          direct_callbacks=direct and not wants_compact(role))
+                          direct_callbacks=direct and not compact)
 
 
 class _Stop(Exception):
@@ -331,12 +332,12 @@ def _prepare_fork():
     return prctl
 
 
-def _die_with_parent(prctl=None) -> None:
-    """Linux: deliver SIGTERM to this process when its parent dies."""
+def _die_with_parent(prctl) -> None:
+    """Linux: deliver SIGTERM to this process when its parent dies (``prctl``
+    from :func:`_prepare_fork`; None: not available)."""
+    if prctl is None:
+        return
     try:
-        if prctl is None:
-            import ctypes
-            prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
         PR_SET_PDEATHSIG = 1
         prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except Exception:  # pragma: no cover - non-Linux

@@ -209,7 +209,7 @@ def write_world_lost(out_dir: Path, sc, monitor: StateMonitor) -> dict:
     for k in sorted(poses):
         if k + 1 >= sc.ticks:
             break
-        if len(poses[k]) != sc.n * width or msg_floats(poses[k]) is None:
+        if msg_floats(poses[k], sc.n * width) is None:
             continue
         phys.pose = np.asarray(poses[k], dtype=float).reshape(sc.n, width)
         p = phys.points()

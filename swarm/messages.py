@@ -43,7 +43,7 @@ _LIST = frozenset({list})
 _BOOL = frozenset({bool})
 _DICT = frozenset({dict})
 
-SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
+SCHEMAS: dict[str, dict[str, frozenset]] = {
     "clock": {"k": _INT, "t": _NUM, "phase": _INT, "seqs": _LIST, "end": _BOOL},
     "sense_q": {"i": _INT, "k": _INT, "nbrs": _LIST},
     "sense": {"i": _INT, "k": _INT, "p": _LIST, "theta": _NUM, "r": _LIST},
@@ -65,15 +65,7 @@ def encode(kind: str, **fields: Any) -> bytes:
     return msgpack.packb({"v": VERSION, "type": kind, **fields}, use_bin_type=True)
 
 
-#: Per type: the (field, allowed types) pairs a decoder checks, in schema order.
-_CHECKS: dict[str, tuple[tuple[str, frozenset], ...]] = {k: tuple(v.items()) for k, v in SCHEMAS.items()}
-
-
-class _Missing:
-    pass
-
-
-_MISSING = _Missing()
+_MISSING = object()
 
 
 class Decoder:
@@ -118,7 +110,7 @@ class Decoder:
             self._reject(key, "type")
             return None
         get = msg.get
-        for field, types in _CHECKS[kind]:
+        for field, types in SCHEMAS[kind].items():
             if type(get(field, _MISSING)) not in types:
                 self._reject(key, f"field:{field}")
                 return None
@@ -141,6 +133,17 @@ def sender_of(key: str, prefix: str) -> int | None:
         return None
     tail = key[len(prefix):]
     return int(tail) if tail.isdigit() else None
+
+
+def float_rows(rows: Any, width: int) -> "np.ndarray | None":
+    """A list of ``len(rows)`` lists of ``width`` finite numbers as a float array
+    ``(len(rows), width)``, else ``None`` (bools are not numbers)."""
+    import numpy as np
+    if type(rows) is not list or not all(
+            type(row) is list and len(row) == width and all(type(v) in _NUM for v in row) for row in rows):
+        return None
+    arr = np.array(rows, dtype=float).reshape(len(rows), width)
+    return arr if np.isfinite(arr).all() else None
 
 
 def floats(values: Any, length: int | None = None) -> list[float] | None:

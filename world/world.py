@@ -25,26 +25,11 @@ from typing import Any, Callable
 import numpy as np
 
 from swarm import messages as msg
+from swarm import metrics
 from swarm.physics import Physics
 from swarm.recorder import Recorder
 
 log = logging.getLogger("swarm.world")
-
-
-def timing_summary(stamps: list[tuple[float, float, float]]) -> dict:
-    """Where a lockstep tick's time goes, from the (clock 1, last ready, last cmd)
-    times of each tick: median and 90th percentile [ms] of ``phase1`` (clock 1 to
-    the last ready: sensing and trigger tests), ``phase2`` (to the last cmd:
-    events and control) and ``world`` (the last cmd to the next clock 1:
-    recording and integrating)."""
-    out: dict = {"ticks": len(stamps)}
-    if len(stamps) >= 2:
-        t = np.asarray(stamps)
-        parts = {"phase1": t[:, 1] - t[:, 0], "phase2": t[:, 2] - t[:, 1], "world": t[1:, 0] - t[:-1, 2]}
-        for name, d in parts.items():
-            out[f"{name}_ms_p50"] = float(np.percentile(d, 50) * 1e3)
-            out[f"{name}_ms_p90"] = float(np.percentile(d, 90) * 1e3)
-    return out
 
 
 class World:
@@ -362,7 +347,6 @@ class World:
         self._flush(pending)
         self.phys.tally()
         self._record_state(k)
-        return None
 
     def _flush(self, pending: tuple[int, dict] | None, post: bool = True) -> None:
         if pending is not None:
@@ -406,7 +390,8 @@ class World:
                 t0 = time.perf_counter()
                 self._clock(k, 1)
                 if one_phase:
-                    pending = self._record_off_path(k, pending)
+                    self._record_off_path(k, pending)
+                    pending = None
                     # Readies carry the event seqs the next clock announces: wait for them too
                     # (ready and cmd arrive on different subscriber threads, in either order).
                     got = self._wait(self._ready, expect, timeout)
@@ -418,7 +403,8 @@ class World:
                     self._clock(k, 2)
                     # Phase 1 is the busy one for the world (it answers every agent's
                     # sense query): record and publish while the agents compute their controls.
-                    pending = self._record_off_path(k, pending)
+                    self._record_off_path(k, pending)
+                    pending = None
                     self._wait(self._cmds, got, timeout)
                 t2 = time.perf_counter()
                 with self._lock:
@@ -432,7 +418,7 @@ class World:
             pending = None
         finally:
             self._flush(pending, post=False)     # interrupted: keep the last tick's controls
-            self.rec.extra["lockstep_timing"] = timing_summary(timing)
+            self.rec.extra["lockstep_timing"] = metrics.lockstep_timing(timing)
 
     # -- realtime -----------------------------------------------------------------
 
@@ -478,7 +464,8 @@ class World:
     def finish(self, complete: bool) -> dict:
         """Tell agents the run is over, write the results (also after a failure)."""
         self._finishing = True
-        self.rec.extra["alive_before_end"] = self.alive.tolist()
+        alive_at_end = self.alive.tolist()
+        self.rec.extra["alive_before_end"] = alive_at_end
         try:
             self._clock(self.k, 0, end=True)
         except Exception as exc:
@@ -487,8 +474,8 @@ class World:
         # of those still alive now: an agent exits right after reporting, and its
         # token's disappearance can overtake its report.)
         deadline = time.monotonic() + 2.0
+        expected = [i for i, a in enumerate(alive_at_end) if a]
         with self._lock:
-            expected = np.flatnonzero(self.alive).tolist()
             while time.monotonic() < deadline and not all(self.agent_reports.get(i) for i in expected):
                 self._lock.wait(0.05)
             reports = dict(self.agent_reports)
