@@ -1,8 +1,8 @@
 """The agent process: one robot's controller with only local state.
 
 It knows its id, its neighbours and their desired distances, its parameters,
-its memories and its buffer of past senses (all in a one-agent
-:class:`swarm.step.Controllers`).  It subscribes only to ``clock`` and its
+its memories and its buffer of past senses (all in its
+:class:`swarm.step.AgentController`, the step the reference simulator runs).  It subscribes only to ``clock`` and its
 neighbours' ``event/<j>``, senses through the world's ``sense/<i>``
 queryable, and publishes ``event/<i>``, ``ready/<i>`` and ``cmd/<i>``.
 
@@ -28,7 +28,7 @@ import numpy as np
 
 from swarm import messages as msg
 from swarm.plant import si_to_unicycle
-from swarm.step import ControlParams, Controllers
+from swarm.step import AgentController, ControlParams
 
 log = logging.getLogger("swarm.agent")
 
@@ -70,7 +70,7 @@ class Agent:
         self.i = i
         self.t = transport
         self.nbrs = [int(j) for j in sc.neighbours[i]]
-        self.ctl = Controllers([i], [sc.neighbours[i]], [sc.desired_sq(i)], sc.dim, ControlParams.from_scenario(sc))
+        self.ctl = AgentController(i, sc.neighbours[i], sc.desired_sq(i), sc.dim, ControlParams.from_scenario(sc))
         self.arrival = arrival or (lambda j, s, k: k)
         self.on_tick = on_tick or (lambda k: None)
         self.sense_lost = sense_lost or (lambda k: False)
@@ -147,7 +147,7 @@ class Agent:
     _sense_delay_max = 0
     _sense_faulty = False      #: the plan has sense faults: an empty reply is a dropout, not a retry
 
-    def _sense(self, k: int) -> tuple[np.ndarray, float, np.ndarray] | None:
+    def _sense(self, k: int) -> tuple[list, float, list] | None:
         q = msg.encode("sense_q", i=self.i, k=k, nbrs=self.nbrs)
         deadline = time.monotonic() + self.sc.emulator["phase_timeout_s"]
         while time.monotonic() < deadline and not self._world_lost.is_set():
@@ -171,8 +171,8 @@ class Agent:
 
     _unseen = False
 
-    def _parse_sense(self, m: dict) -> tuple[np.ndarray, float, np.ndarray] | None:
-        """(p_i, θ_i, r) from a decoded sense reply; None (counted) if malformed,
+    def _parse_sense(self, m: dict) -> tuple[list, float, list] | None:
+        """(p_i, θ_i, r) as floats from a decoded sense reply; None (counted) if malformed,
         or if a neighbour out of range has never been seen (``_unseen``)."""
         self._unseen = False
         dim, deg = self.sc.dim, len(self.nbrs)
@@ -183,12 +183,12 @@ class Agent:
             return None
         if None not in rows:
             # Every neighbour seen (the usual case): validate and convert in one go.
-            r_arr = msg.float_rows(rows, dim)
-            if r_arr is None:
+            r = msg.float_rows(rows, dim)
+            if r is None:
                 self.dec._reject(f"sense/{self.i}", "shape")
                 return None
-            self._last_full = rows                  # last seen rows (for a later range limit)
-            return np.array(p), float(m["theta"]), r_arr
+            self._last_full = r                     # last seen rows (for a later range limit)
+            return p, float(m["theta"]), r
         if self._last_full is not None:
             self._last_r.update(enumerate(self._last_full))
             self._last_full = None
@@ -207,7 +207,7 @@ class Agent:
                 r[s_] = self._last_r[s_]
             else:
                 self._last_r[s_] = x
-        return np.array(p), float(m["theta"]), np.array(r, dtype=float).reshape(len(self.nbrs), self.sc.dim)
+        return p, float(m["theta"]), r
 
     def _note_announced(self, seqs: list, k: int) -> None:
         """Record events the clock announces (sender j, seq s, sent at tick k)."""
@@ -260,7 +260,7 @@ class Agent:
             for j, s, _ in items:
                 del self._inbox[j][s]
         for j, s, t in sorted(items, key=lambda x: (x[1], x[0])):
-            if self.ctl.apply_events(0, j, s, t):
+            if self.ctl.apply_events(j, s, t):
                 self.stats.events_applied += 1
 
     def _publish_event(self, fired: bool, k: int) -> None:
@@ -295,12 +295,12 @@ class Agent:
             return False
         p, theta, r = sensed
         self._theta = theta
-        self.ctl.sense(k, p[None, :], r[None, :, :])
+        self.ctl.sense(k, p, r)
         if self.sc.event_latency >= 1:
             self._wait_events(k)
             self._apply_events(k)
         test = self.ctl.trigger()
-        fired = bool(test.triggered[0])
+        fired = test.triggered
         self._publish_event(fired, k)
         self.t.put(f"ready/{self.i}", msg.encode("ready", i=self.i, k=k, triggered=fired, seq=self.seq))
         self._fired, self._test, self._phase1_tick = fired, test, k
@@ -323,27 +323,29 @@ class Agent:
 
     def _command(self, k: int) -> bytes:
         """Update the control (own memories, ū if triggered, CBF filter) and encode tick k's ``cmd``."""
-        out = self.ctl.update(np.array([self._fired]))
-        u = out.u[0]
-        cmd = si_to_unicycle(out.u, np.array([self._theta]), self.sc.robot.l_m)[0] if self.sc.unicycle else np.zeros(2)
+        out = self.ctl.update(self._fired)
         test = self._test
         st = self.ctl.qp_stats
-        thr = float(test.threshold[0])
+        thr = test.threshold
         return msg.encode(
-            "cmd", i=self.i, k=k, u=u.tolist(), cmd=cmd.tolist(), tau1=bool(out.tau1[0]), tau2=bool(out.tau2[0]),
-            qp=bool(out.qp_active[0]), u_bar=self.ctl.u_bar[0].tolist(), e=float(test.e_norm[0]),
-            thr=thr if math.isfinite(thr) else -1.0, lhs=float(test.lhs[0]),
+            "cmd", i=self.i, k=k, u=out.u, cmd=self._unicycle(out.u), tau1=out.tau1, tau2=out.tau2,
+            qp=out.qp_active, u_bar=list(self.ctl.u_bar), e=test.e_norm,
+            thr=thr if math.isfinite(thr) else -1.0, lhs=test.lhs,
             period_s=self._period, qps=st.solves, qpf=st.fallbacks, qpi=st.infeasible)
+
+    def _unicycle(self, u: list) -> list:
+        """(v, ω) for SI input u by the diffeomorphism (as the reference maps its batch); zeros for SI robots."""
+        if not self.sc.unicycle:
+            return [0.0, 0.0]
+        return si_to_unicycle(np.array([u]), np.array([self._theta]), self.sc.robot.l_m)[0].tolist()
 
     def _send_held(self, k: int) -> None:
         """Command of a tick without a sense: the held input, no events."""
-        u = self.ctl.u[0]
-        cmd = si_to_unicycle(self.ctl.u, np.array([self._theta]), self.sc.robot.l_m)[0] if self.sc.unicycle \
-            else np.zeros(2)
+        u = list(self.ctl.u)
         st = self.ctl.qp_stats
         self.t.put(f"cmd/{self.i}", msg.encode(
-            "cmd", i=self.i, k=k, u=u.tolist(), cmd=cmd.tolist(), tau1=False, tau2=False,
-            qp=bool((self.ctl.u != self.ctl.u_bar).any()), u_bar=self.ctl.u_bar[0].tolist(), e=0.0, thr=-1.0,
+            "cmd", i=self.i, k=k, u=u, cmd=self._unicycle(u), tau1=False, tau2=False,
+            qp=any(a != b for a, b in zip(u, self.ctl.u_bar)), u_bar=list(self.ctl.u_bar), e=0.0, thr=-1.0,
             lhs=0.0, period_s=self._period, qps=st.solves, qpf=st.fallbacks, qpi=st.infeasible, dropout=True))
         self.stats.ticks += 1
 
@@ -399,10 +401,10 @@ class Agent:
                 k, p, theta, r = sensed
                 self._theta = theta
                 if k > self.ctl.k:
-                    self.ctl.sense(k, p[None, :], r[None, :, :])
+                    self.ctl.sense(k, p, r)
                     self._apply_events(k)
                     test = self.ctl.trigger()
-                    fired = bool(test.triggered[0])
+                    fired = test.triggered
                     self._publish_event(fired, k)
                     self._fired, self._test, self._phase1_tick = fired, test, k
                     self.phase2(k, [])

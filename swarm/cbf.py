@@ -25,12 +25,13 @@ import importlib.util
 import sys
 import threading
 import types
-from itertools import combinations
 from dataclasses import dataclass
+from itertools import combinations
+from typing import Sequence
 
 import numpy as np
 
-from swarm.law import dot, sq_norm
+from swarm.law import sq_norm_one
 
 #: Relative slack of the feasibility test: a constraint counts as violated
 #: when r·u exceeds γh³ by more than this times max(1, |γh³|).
@@ -106,27 +107,62 @@ def _make_csc(ext, shape, data, indices, indptr):
                     del sys.modules[name]
 
 
+def constraint_bounds_one(delta2: Sequence[float], delta_min: float, gamma: float) -> list[float]:
+    """One agent's CBF bounds b_j = γ h_ij³ with h_ij = δ_ij² − δ_min² (rows: a_j = r_ij)."""
+    dm2 = delta_min * delta_min
+    out = []
+    for d2 in delta2:
+        h = d2 - dm2
+        out.append(gamma * (h * h * h))
+    return out
+
+
+def feasible_one(u: Sequence[float], r: Sequence[Sequence[float]], delta_min: float, gamma: float,
+                 u_max: float, delta2: Sequence[float]) -> bool:
+    """Whether one agent's input ``u`` satisfies its constraints r_ij·u ≤ γh_ij³ (to
+    :data:`FEAS_TOL`) and the box |u| ≤ u_max; ``delta2`` are the ‖r_ij‖²."""
+    for row, b in zip(r, constraint_bounds_one(delta2, delta_min, gamma)):
+        lhs = row[0] * u[0]
+        for c in range(1, len(u)):
+            lhs = lhs + row[c] * u[c]
+        ab = abs(b)
+        if not lhs <= b + FEAS_TOL * (ab if not ab < 1.0 else 1.0):   # max(1, |b|), NaN as numpy's
+            return False
+    lim = u_max * (1.0 + FEAS_TOL)
+    return all(abs(c) <= lim for c in u)
+
+
+def _delta2(r: np.ndarray, delta2: np.ndarray | None) -> np.ndarray:
+    """‖r_ij‖² of a batch (as :func:`swarm.law.sq_norm_one` computes them), unless given."""
+    if delta2 is not None:
+        return np.asarray(delta2, dtype=float)
+    r = np.asarray(r, dtype=float)
+    return np.array([[sq_norm_one(row) for row in rows] for rows in r.tolist()], dtype=float).reshape(r.shape[:2])
+
+
 def constraint_rows(r: np.ndarray, mask: np.ndarray | None, delta_min: float, gamma: float,
                     delta2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Rows ``a = r_ij`` and bounds ``b = γ h_ij³`` of the CBF constraints a·u ≤ b.
+    """Rows ``a = r_ij`` and bounds ``b = γ h_ij³`` of a batch's CBF constraints a·u ≤ b.
 
     ``r`` (A, m, D) current relative positions (``delta2``: their squared norms,
-    if already computed); returns a (A, m, D), b (A, m).
+    if already computed); returns a (A, m, D), b (A, m) (:func:`constraint_bounds_one`
+    per agent; padded slots are bounded too and must be ignored by the caller).
     """
-    h = (sq_norm(r) if delta2 is None else delta2) - delta_min * delta_min
-    return r, gamma * (h * h * h)
+    d2 = _delta2(r, delta2)
+    return r, np.array([constraint_bounds_one(row, delta_min, gamma) for row in d2.tolist()],
+                       dtype=float).reshape(d2.shape)
 
 
 def feasible(u: np.ndarray, r: np.ndarray, mask: np.ndarray | None, delta_min: float, gamma: float,
              u_max: float, delta2: np.ndarray | None = None) -> np.ndarray:
-    """Whether each agent's input ``u`` (A, D) satisfies all its constraints
+    """:func:`feasible_one` for each agent of a batch: ``u`` (A, D), ``r`` (A, m, D)
     (``mask = None``: every slot is a neighbour)."""
-    a, b = constraint_rows(r, mask, delta_min, gamma, delta2)
-    lhs = dot(a, u[:, None, :])
-    ok = lhs <= b + FEAS_TOL * np.maximum(1.0, np.abs(b))
-    ok_cbf = (ok if mask is None else ok | ~mask).all(axis=1)
-    ok_box = (np.abs(u) <= u_max * (1.0 + FEAS_TOL)).all(axis=1)
-    return ok_cbf & ok_box
+    d2 = _delta2(r, delta2).tolist()
+    U, R = np.asarray(u, dtype=float).tolist(), np.asarray(r, dtype=float).tolist()
+    m = np.shape(r)[1]
+    real = [list(range(m))] * len(U) if mask is None else [np.flatnonzero(row).tolist() for row in mask]
+    return np.array([feasible_one(U[i], [R[i][s] for s in idx], delta_min, gamma, u_max, [d2[i][s] for s in idx])
+                     for i, idx in enumerate(real)], dtype=bool)
 
 
 @dataclass

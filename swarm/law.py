@@ -1,25 +1,37 @@
 """The paper's mathematics: D_ij, z_i, B_i, β_i, the trigger ``event_distr`` and
 the nominal law ``eq:distributed_ctrl_i``.
 
-Every function works on a *batch* of agents ``A`` with ``m`` neighbour slots:
+**One agent's step** (:func:`event_distr_one`, :func:`nominal_control_one`)
+is the implementation: it takes one agent's own point, its m neighbours'
+relative positions and its memories as sequences of Python floats and writes
+the paper's sums Σ_j as loops in ascending neighbour order.  An agent process
+calls it for itself; the reference simulator calls it for each of its N agents
+(:class:`swarm.step.Controllers`), so both perform the very same floating-point
+operations in the same order — bitwise equal by construction.  Python floats
+are IEEE doubles and only correctly rounded operations are used (+, −, ×, ÷,
+√, |·|), with IEEE's answers where Python would raise (÷ 0, √ of a negative:
+:func:`_div`, :func:`_sqrt`).  For one agent with a handful of neighbours this
+is 3–4× faster than numpy, whose per-call cost dominates arrays of 2–40
+numbers (docs/architecture.md, "One control step, one implementation").
+
+The **batch** functions (:func:`event_distr`, :func:`nominal_control`) take
+arrays for a batch of ``A`` agents with ``m`` neighbour slots:
 
 * ``r``      ``(A, m, D)`` relative positions r_ij = x_j − x_i (sensed),
-* ``mask``   ``(A, m)``    which slots hold a real neighbour,
+* ``mask``   ``(A, m)``    which slots hold a real neighbour (``None``: all),
 * ``dd2``    ``(A, m)``    desired squared distances δ̃_ij²,
 
-so the reference simulator calls them once for all N agents (``A = N``,
-``m`` = max degree) and an agent process calls them for itself (``A = 1``,
-``m`` = its degree).  To make both produce *bitwise* identical results, sums
-over neighbours are accumulated slot by slot in ascending neighbour order
-(:func:`slot_sum`), masked slots add an exact ``0.0``, and vector norms add
-their components in order (:func:`norm`) — never ``np.sum``'s pairwise
-summation or BLAS, whose association depends on the array length.
-Only correctly rounded IEEE operations (+, −, ×, ÷, √) are used.
+and apply the one-agent step to each agent's real slots.  The metrics
+(:func:`formation_error`, :func:`lyapunov`) are vectorised numpy: they are
+computed by the world and the reference, never by an agent, and add in the
+same slot and component order (:func:`slot_sum`, :func:`sq_norm`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -74,24 +86,165 @@ def distance_error(delta2: np.ndarray, dd2: np.ndarray) -> np.ndarray:
     return delta2 - dd2
 
 
-def z_vector(r: np.ndarray, d_ij: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """z_i = Σ_j D_ij (x_i − x_j) = Σ_j D_ij (−r_ij)."""
-    return slot_sum(d_ij[..., None] * (-r), mask)
+# ----------------------------------------------------------------- one agent
+
+Floats = Sequence[float]
+_INF = math.inf
+_NAN = math.nan
 
 
-def b_term(delta: np.ndarray, d_ij: np.ndarray, sum_delta3: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _div(a: float, b: float) -> float:
+    """a / b with IEEE semantics (±inf or NaN for b = 0, where Python raises)."""
+    if b != 0.0:
+        return a / b
+    if a != a or a == 0.0:
+        return _NAN
+    return math.copysign(_INF, a) * math.copysign(1.0, b)
+
+
+def _sqrt(x: float) -> float:
+    """√x with IEEE semantics (NaN for x < 0, where Python raises)."""
+    return math.sqrt(x) if x >= 0.0 else _NAN
+
+
+def sq_norm_one(v: Floats) -> float:
+    """‖v‖², components added in order."""
+    acc = v[0] * v[0]
+    for c in v[1:]:
+        acc = acc + c * c
+    return acc
+
+
+def z_vector_one(r: Sequence[Floats], d_ij: Floats) -> list[float]:
+    """z_i = Σ_j D_ij (x_i − x_j) = Σ_j D_ij (−r_ij), slot by slot (D floats; m ≥ 1)."""
+    d0 = d_ij[0]
+    z = [d0 * -c for c in r[0]]
+    for ds, rs in zip(d_ij[1:], r[1:]):
+        z = [a + ds * -c for a, c in zip(z, rs)]
+    return z
+
+
+def sum_delta3_one(delta2: Floats, delta: Floats) -> float:
+    """Σ_j δ_ij³ (as δ_ij²·δ_ij), slot by slot."""
+    acc = delta2[0] * delta[0]
+    for a, b in zip(delta2[1:], delta[1:]):
+        acc = acc + a * b
+    return acc
+
+
+def b_term_one(delta: Floats, d_ij: Floats, sum_delta3: float) -> float:
     """B_i = ½ (Σ_j δ_ij |D_ij| / Σ_j δ_ij³ + 1)   (eq. ``eq:B_i``)."""
-    return 0.5 * (slot_sum(delta * np.abs(d_ij), mask) / sum_delta3 + 1.0)
+    acc = delta[0] * abs(d_ij[0])
+    for a, b in zip(delta[1:], d_ij[1:]):
+        acc = acc + a * abs(b)
+    return 0.5 * (_div(acc, sum_delta3) + 1.0)
 
 
-def beta(z_norm: np.ndarray, sum_delta3: np.ndarray, b: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
+def beta_one(z_norm: float, sum_delta3: float, b: float, sigma: float) -> float:
     """β_i = σ_i (√(‖z_i‖ / Σ_j δ_ij³ + B_i²) − B_i)   (eq. ``eq:beta_i``)."""
-    return sigma * (np.sqrt(z_norm / sum_delta3 + b * b) - b)
+    return sigma * (_sqrt(_div(z_norm, sum_delta3) + b * b) - b)
 
 
-def trigger_threshold(beta_i: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Right-hand side of ``event_distr`` per slot: (√(β_i + 1) − 1) δ_ij."""
-    return (np.sqrt(beta_i + 1.0) - 1.0)[:, None] * delta
+def trigger_threshold_one(beta_i: float, delta: Floats) -> list[float]:
+    """Right-hand side of ``event_distr`` per neighbour: (√(β_i + 1) − 1) δ_ij."""
+    f = _sqrt(beta_i + 1.0) - 1.0
+    return [f * d for d in delta]
+
+
+class AgentTrigger(NamedTuple):
+    """Outcome of ``event_distr`` for one agent."""
+
+    triggered: bool    #: the condition holds for some neighbour
+    lhs: float         #: max_j ‖e_j − e_i‖ [m] (0 without neighbours)
+    threshold: float   #: min_j (√(β_i+1) − 1) δ_ij [m] (inf without neighbours)
+    e_norm: float      #: ‖e_i‖ [m]
+    beta: float        #: β_i
+    z_norm: float      #: ‖z_i‖
+
+
+def event_distr_one(p: Floats, r: Sequence[Floats], dd2: Floats, mem_self: Floats,
+                    mem_nbr: Sequence[Floats], sigma: float, delta2: Floats | None = None) -> AgentTrigger:
+    """The distributed trigger (eq. ``event_distr``) of one agent at its current sense.
+
+    Parameters
+    ----------
+    p : own controlled point p_i(t_k), D floats [m]
+    r : m rows r_ij = p_j(t_k) − p_i(t_k) [m], in neighbour order
+    dd2 : m desired squared distances δ̃_ij² [m²]
+    mem_self : p_i(t_ki), own position at the last own trigger [m]
+    mem_nbr : m rows p_j(t_kj), the neighbours' positions as remembered [m]
+    sigma : σ_i ∈ (0, 1)
+    delta2 : the m values δ_ij² = ‖r_ij‖² (:func:`sq_norm_one`), if already computed
+
+    Agent i triggers when ‖e_j − e_i‖ ≥ (√(β_i + 1) − 1) δ_ij for some neighbour
+    j, with e_i = p_i(t_ki) − p_i(t_k) and e_j = p_j(t_kj) − p_j(t_k),
+    p_j(t_k) = p_i(t_k) + r_ij.
+    """
+    if delta2 is None:
+        delta2 = [sq_norm_one(row) for row in r]
+    e_i = [a - b for a, b in zip(mem_self, p)]
+    e_norm = math.sqrt(sq_norm_one(e_i))
+    if not r:
+        return AgentTrigger(False, 0.0, _INF, e_norm, _NAN, 0.0)
+    delta = [math.sqrt(x) for x in delta2]
+    d_ij = [a - b for a, b in zip(delta2, dd2)]          # D_ij
+    z_norm = math.sqrt(sq_norm_one(z_vector_one(r, d_ij)))
+    s3 = sum_delta3_one(delta2, delta)
+    beta_i = beta_one(z_norm, s3, b_term_one(delta, d_ij, s3), sigma)
+    thr = trigger_threshold_one(beta_i, delta)
+    lhs = []
+    for mn, rs in zip(mem_nbr, r):
+        acc = None
+        for m_c, p_c, r_c, e_c in zip(mn, p, rs, e_i):
+            x = (m_c - (p_c + r_c)) - e_c        # e_j − e_i, component c
+            acc = x * x if acc is None else acc + x * x
+        lhs.append(math.sqrt(acc))
+    fires = any(a >= b for a, b in zip(lhs, thr))
+    return AgentTrigger(fires, _max(lhs), _min(thr), e_norm, beta_i, z_norm)
+
+
+def _max(v: list[float]) -> float:
+    """max as numpy's: NaN if any value is NaN."""
+    out = max(v)
+    return _NAN if out != out or any(x != x for x in v) else out
+
+
+def _min(v: list[float]) -> float:
+    """min as numpy's: NaN if any value is NaN."""
+    out = min(v)
+    return _NAN if out != out or any(x != x for x in v) else out
+
+
+def nominal_control_one(mem_self: Floats, mem_nbr: Sequence[Floats], dd2: Floats, alpha: float) -> list[float]:
+    """ū_i = −α Σ_j (δ_ij² − δ̃_ij²)(x_i(t_ki) − x_j(t_kj))   (eq. ``eq:distributed_ctrl_i``)
+
+    for one agent, with δ_ij = ‖x_j(t_kj) − x_i(t_ki)‖ from its memories.  Returns D floats [m/s].
+    """
+    acc = None
+    for mn, d2 in zip(mem_nbr, dd2):
+        diff = [a - b for a, b in zip(mem_self, mn)]       # x_i(t_ki) − x_j(t_kj)
+        d = sq_norm_one(diff) - d2
+        acc = [d * c for c in diff] if acc is None else [a + d * c for a, c in zip(acc, diff)]
+    if acc is None:
+        return [-alpha * 0.0 for _ in mem_self]
+    return [-alpha * a for a in acc]
+
+
+# ------------------------------------------------------------ batch of agents
+
+def _slots(mask: np.ndarray | None, a: int, m: int) -> list[list[int] | None]:
+    """Each agent's real slots (None: all m)."""
+    if mask is None:
+        return [None] * a
+    out = []
+    for row in np.asarray(mask, dtype=bool):
+        idx = np.flatnonzero(row).tolist()
+        out.append(None if len(idx) == m else idx)
+    return out
+
+
+def _take(rows: list, idx: list[int] | None) -> list:
+    return rows if idx is None else [rows[s] for s in idx]
 
 
 @dataclass(frozen=True)
@@ -105,61 +258,53 @@ class TriggerTest:
     beta: np.ndarray        #: (A,) β_i
     z_norm: np.ndarray      #: (A,) ‖z_i‖
 
+    @classmethod
+    def of(cls, tests: Sequence[AgentTrigger]) -> "TriggerTest":
+        """Stack one-agent outcomes."""
+        cols = list(zip(*tests)) if tests else [()] * 6
+        return cls(triggered=np.array(cols[0], dtype=bool), lhs=np.array(cols[1], dtype=float),
+                   threshold=np.array(cols[2], dtype=float), e_norm=np.array(cols[3], dtype=float),
+                   beta=np.array(cols[4], dtype=float), z_norm=np.array(cols[5], dtype=float))
+
 
 def event_distr(p: np.ndarray, r: np.ndarray, mask: np.ndarray | None, dd2: np.ndarray,
                 mem_self: np.ndarray, mem_nbr: np.ndarray, sigma: float | np.ndarray,
                 delta2: np.ndarray | None = None) -> TriggerTest:
-    """The distributed trigger (eq. ``event_distr``) at the current positions.
+    """:func:`event_distr_one` for each agent of a batch (its real slots).
 
-    Parameters
-    ----------
-    p : (A, D) own controlled point p_i(t_k) [m]
-    r : (A, m, D) sensed r_ij = p_j(t_k) − p_i(t_k) [m]
-    mask, dd2 : slot mask and desired squared distances δ̃_ij² [m²]
-    mem_self : (A, D) p_i(t_ki), own position at the last own trigger [m]
-    mem_nbr : (A, m, D) p_j(t_kj) as agent i remembers it [m]
-    sigma : σ_i ∈ (0, 1)
-    delta2 : optional (A, m) δ_ij² = ‖r_ij‖² (:func:`sq_norm` of ``r``) if already computed
-
-    The measurement errors are e_i = p_i(t_ki) − p_i(t_k) and
-    e_j = p_j(t_kj) − p_j(t_k), with p_j(t_k) = p_i(t_k) + r_ij.
+    ``p`` (A, D), ``r`` (A, m, D), ``mask`` (A, m) or None, ``dd2`` (A, m),
+    ``mem_self`` (A, D), ``mem_nbr`` (A, m, D), ``sigma`` scalar or (A,),
+    ``delta2`` (A, m) if already computed.
     """
-    if delta2 is None:
-        delta2 = sq_norm(r)
-    delta = np.sqrt(delta2)
-    d_ij = distance_error(delta2, dd2)
-    z = z_vector(r, d_ij, mask)
-    z_norm = norm(z)
-    sum_delta3 = slot_sum(delta2 * delta, mask)
-    b = b_term(delta, d_ij, sum_delta3, mask)
-    beta_i = beta(z_norm, sum_delta3, b, sigma)
-    thr = trigger_threshold(beta_i, delta)
-    e_i = mem_self - p
-    e_j = mem_nbr - (p[:, None, :] + r)
-    lhs = norm(e_j - e_i[:, None, :])
-    fires = lhs >= thr
-    if mask is not None:
-        fires &= mask
-        lhs, thr = np.where(mask, lhs, 0.0), np.where(mask, thr, np.inf)
-    return TriggerTest(
-        triggered=fires.any(axis=1),
-        lhs=lhs.max(axis=1),
-        threshold=thr.min(axis=1),
-        e_norm=norm(e_i),
-        beta=beta_i,
-        z_norm=z_norm,
-    )
+    a, m = np.shape(dd2)
+    slots = _slots(mask, a, m)
+    sig = np.broadcast_to(np.asarray(sigma, dtype=float), (a,)).tolist()
+    P, R, DD, MS, MN = (np.asarray(x, dtype=float).tolist() for x in (p, r, dd2, mem_self, mem_nbr))
+    D2 = None if delta2 is None else np.asarray(delta2, dtype=float).tolist()
+    return TriggerTest.of([event_distr_one(P[i], _take(R[i], idx), _take(DD[i], idx), MS[i], _take(MN[i], idx),
+                                           sig[i], None if D2 is None else _take(D2[i], idx))
+                           for i, idx in enumerate(slots)])
 
 
-def nominal_control(mem_self: np.ndarray, mem_nbr: np.ndarray, mask: np.ndarray, dd2: np.ndarray,
+def z_vector(r: np.ndarray, d_ij: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """:func:`z_vector_one` for each agent of a batch: ``r`` (A, m, D), ``d_ij`` (A, m); returns (A, D)."""
+    a, m, dim = np.shape(r)
+    R, DIJ = np.asarray(r, dtype=float).tolist(), np.asarray(d_ij, dtype=float).tolist()
+    out = []
+    for i, idx in enumerate(_slots(mask, a, m)):
+        rows = _take(R[i], idx)
+        out.append(z_vector_one(rows, _take(DIJ[i], idx)) if rows else [0.0] * dim)
+    return np.array(out, dtype=float).reshape(a, dim)
+
+
+def nominal_control(mem_self: np.ndarray, mem_nbr: np.ndarray, mask: np.ndarray | None, dd2: np.ndarray,
                     alpha: float) -> np.ndarray:
-    """ū_i = −α Σ_j (δ_ij² − δ̃_ij²)(x_i(t_ki) − x_j(t_kj))   (eq. ``eq:distributed_ctrl_i``),
-
-    with δ_ij = ‖x_j(t_kj) − x_i(t_ki)‖ from the memories.  Returns (A, D) [m/s].
-    """
-    diff = mem_self[:, None, :] - mem_nbr          # x_i(t_ki) − x_j(t_kj)
-    d_ij = distance_error(sq_norm(diff), dd2)
-    return -alpha * slot_sum(d_ij[..., None] * diff, mask)
+    """:func:`nominal_control_one` for each agent of a batch; returns (A, D) [m/s]."""
+    a, m = np.shape(dd2)
+    slots = _slots(mask, a, m)
+    MS, MN, DD = (np.asarray(x, dtype=float).tolist() for x in (mem_self, mem_nbr, dd2))
+    out = [nominal_control_one(MS[i], _take(MN[i], idx), _take(DD[i], idx), alpha) for i, idx in enumerate(slots)]
+    return np.array(out, dtype=float).reshape(np.shape(mem_self))
 
 
 def formation_error(r: np.ndarray, mask: np.ndarray, dd2: np.ndarray) -> float:

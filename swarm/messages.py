@@ -26,6 +26,7 @@ stats       agent i → world at the end of the run: fault counters, loop
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections import Counter
 from typing import Any
@@ -42,6 +43,7 @@ _NUM = frozenset({int, float})
 _LIST = frozenset({list})
 _BOOL = frozenset({bool})
 _DICT = frozenset({dict})
+_isfinite = math.isfinite
 
 SCHEMAS: dict[str, dict[str, frozenset]] = {
     "clock": {"k": _INT, "t": _NUM, "phase": _INT, "seqs": _LIST, "end": _BOOL},
@@ -135,15 +137,14 @@ def sender_of(key: str, prefix: str) -> int | None:
     return int(tail) if tail.isdigit() else None
 
 
-def float_rows(rows: Any, width: int) -> "np.ndarray | None":
-    """A list of ``len(rows)`` lists of ``width`` finite numbers as a float array
-    ``(len(rows), width)``, else ``None`` (bools are not numbers)."""
-    import numpy as np
+def float_rows(rows: Any, width: int) -> "list[list[float]] | None":
+    """A list of lists of ``width`` finite numbers as lists of floats, else ``None``
+    (bools are not numbers)."""
     if type(rows) is not list or not all(
             type(row) is list and len(row) == width and all(type(v) in _NUM for v in row) for row in rows):
         return None
-    arr = np.array(rows, dtype=float).reshape(len(rows), width)
-    return arr if np.isfinite(arr).all() else None
+    out = [[float(v) for v in row] for row in rows]
+    return out if all(_isfinite(v) for row in out for v in row) else None
 
 
 def floats(values: Any, length: int | None = None) -> list[float] | None:

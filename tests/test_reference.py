@@ -11,12 +11,12 @@ import warnings
 import numpy as np
 import pytest
 
-from swarm import reference
+from swarm import law, reference
 from swarm import scenario as S
 from swarm.physics import Physics
 from swarm.plant import controlled_point, si_to_unicycle
 from swarm.results import SUMMARY_KEYS, TRAJECTORY_ARRAYS, read_summary, read_trajectory
-from swarm.step import ControlParams, Controllers
+from swarm.step import AgentController, ControlParams, Controllers
 
 BALL_3D = """
 name = "ball-30"
@@ -192,19 +192,24 @@ def test_two_runs_are_bitwise_equal():
 # -------------------------------------------------------- batch equivalence
 
 def simulate_per_agent(sc, use_event_api=True):
-    """swarm/reference.py's loop with N one-agent Controllers (A = 1, m = own degree).
+    """swarm/reference.py's loop with N separate one-agent controllers.
 
-    Each agent senses its own point and its neighbours' relative positions, evaluates its
-    own trigger, receives its neighbours' events (by ``apply_events`` as the emulator does,
-    or by the one-row mask) and updates.  Returns arrays shaped like the reference's.
+    With ``use_event_api`` each is an :class:`AgentController` fed Python floats
+    exactly as an agent process feeds it (own point, neighbours' relative
+    positions, ``apply_events`` per received event); otherwise a one-agent
+    :class:`Controllers` batch view with the event mask.  Returns arrays shaped
+    like the reference's.
     """
     phys = Physics(sc)
     prm = ControlParams.from_scenario(sc)
     n, K, d = sc.n, sc.ticks, sc.event_latency
     nbrs = [np.asarray(v) for v in sc.neighbours]
-    ctls = [Controllers([i], [nbrs[i]], [sc.desired_sq(i)], sc.dim, prm) for i in range(n)]
-    for c, v in zip(ctls, nbrs):
-        assert c.nbr.shape == (1, max(1, len(v)))
+    if use_event_api:
+        ctls = [AgentController(i, nbrs[i], sc.desired_sq(i), sc.dim, prm) for i in range(n)]
+    else:
+        ctls = [Controllers([i], [nbrs[i]], [sc.desired_sq(i)], sc.dim, prm) for i in range(n)]
+        for c, v in zip(ctls, nbrs):
+            assert c.nbr.shape == (1, max(1, len(v)))
     out = {k: [] for k in ("triggered", "cbf_event", "qp_active", "u_bar", "u", "p", "e_norm", "threshold",
                            "trigger_lhs")}
     hist: dict[int, np.ndarray] = {}
@@ -215,7 +220,7 @@ def simulate_per_agent(sc, use_event_api=True):
             if use_event_api:
                 for j in nbrs[i]:
                     if fired[j]:
-                        c.apply_events(0, int(j), int(tick), tick)
+                        c.apply_events(int(j), int(tick), tick)
             else:
                 c.apply_event_mask(fired[nbrs[i]][None, :], tick)
 
@@ -223,23 +228,40 @@ def simulate_per_agent(sc, use_event_api=True):
         p = phys.points()
         theta = phys.headings()
         for i, c in enumerate(ctls):
-            c.sense(k, p[i:i + 1], (p[nbrs[i]] - p[i][None, :])[None])
+            if use_event_api:
+                c.sense(k, p[i].tolist(), (p[nbrs[i]] - p[i][None, :]).tolist())
+            else:
+                c.sense(k, p[i:i + 1], (p[nbrs[i]] - p[i][None, :])[None])
         if d >= 1 and k - d >= 1:
             deliver(hist.pop(k - d), k - d)
         tests = [c.trigger() for c in ctls]
+        if use_event_api:
+            tests = [law.TriggerTest.of([t]) for t in tests]
         fired = np.array([t.triggered[0] for t in tests])
         seq += fired
         if d == 0 and k >= 1:
             deliver(fired, k)
         elif d >= 1:
             hist[k] = fired
-        outs = [c.update(fired[i:i + 1]) for i, c in enumerate(ctls)]
-        u = np.concatenate([o.u for o in outs])
+        if use_event_api:
+            steps = [c.update(bool(fired[i])) for i, c in enumerate(ctls)]
+            u = np.array([o.u for o in steps])
+            tau1 = np.array([o.tau1 for o in steps])
+            tau2 = np.array([o.tau2 for o in steps])
+            qp = np.array([o.qp_active for o in steps])
+            u_bar = np.array([c.u_bar for c in ctls])
+        else:
+            outs = [c.update(fired[i:i + 1]) for i, c in enumerate(ctls)]
+            u = np.concatenate([o.u for o in outs])
+            tau1 = np.concatenate([o.tau1 for o in outs])
+            tau2 = np.concatenate([o.tau2 for o in outs])
+            qp = np.concatenate([o.qp_active for o in outs])
+            u_bar = np.concatenate([c.u_bar for c in ctls])
         out["p"].append(p)
-        out["triggered"].append(np.concatenate([o.tau1 for o in outs]))
-        out["cbf_event"].append(np.concatenate([o.tau2 for o in outs]))
-        out["qp_active"].append(np.concatenate([o.qp_active for o in outs]))
-        out["u_bar"].append(np.concatenate([c.u_bar for c in ctls]))
+        out["triggered"].append(tau1)
+        out["cbf_event"].append(tau2)
+        out["qp_active"].append(qp)
+        out["u_bar"].append(u_bar)
         out["u"].append(u)
         out["e_norm"].append(np.concatenate([t.e_norm for t in tests]))
         out["threshold"].append(np.concatenate([t.threshold for t in tests]))

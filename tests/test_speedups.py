@@ -187,10 +187,14 @@ def test_sense_parsing_fast_path_validates_and_keeps_last_seen_rows():
     rows = [[0.1 * j, 0.2, -0.3] for j in range(deg)]
     m = msg.Decoder().decode("sense", msg.encode("sense", i=0, k=1, p=[0.1, 0.2, 0.3], theta=0.0, r=rows), "", 0)
     p, theta, r = ag._parse_sense(m)
-    assert r.shape == (deg, 3) and np.array_equal(r, np.array(rows)) and np.array_equal(p, [0.1, 0.2, 0.3])
-    for bad_row in ([0.1, True, 0.3], [0.1, 0.2], [0.1, float("nan"), 0.2], "x", [0.1, None, 0.2]):
+    assert r == rows and p == [0.1, 0.2, 0.3] and all(type(v) is float for row in r for v in row)
+    for bad_row in ([0.1, True, 0.3], [0.1, 0.2], [0.1, float("nan"), 0.2], [float("inf"), 0.0, 0.2], "x",
+                    [0.1, None, 0.2]):
         assert ag._parse_sense(dict(m, r=[bad_row] + rows[1:])) is None
-    assert ag.dec.rejected["shape"] == 5
+    assert ag.dec.rejected["shape"] == 6
     # a neighbour out of range after full replies: its last seen row is kept
     out = ag._parse_sense(dict(m, r=[None] + rows[1:]))
     assert out is not None and np.array_equal(out[2][0], rows[0]) and ag.stats.out_of_range == 1
+    # integers in a reply are numbers: converted to floats
+    _, _, ri = ag._parse_sense(dict(m, r=[[1, 0, 2]] + rows[1:]))
+    assert ri[0] == [1.0, 0.0, 2.0] and all(type(v) is float for v in ri[0])
