@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from swarm.errors import UsageError, prepare_out_dir
+
 ROOT = Path(__file__).resolve().parents[1]
 FLOOR_PATH = ROOT / "bench" / "floor.py"
 
@@ -409,6 +411,9 @@ def cmd_bench(args) -> int:
         print("error: --ticks must be >= 2", file=sys.stderr)
         return 2
     out = args.out or str(Path("runs") / "bench" / f"bench-{time.strftime('%Y%m%d-%H%M%S')}.json")
+    if Path(out).is_dir():
+        raise UsageError(f"--out {out!r}: is a directory; give a FILE.json")
+    prepare_out_dir(Path(out).parent, "--out")  # before the benchmark, not after it
     if args.every is not None and args.every < 1:
         print("error: --every must be >= 1", file=sys.stderr)
         return 2

@@ -13,6 +13,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from swarm.errors import UsageError, prepare_out_dir
+from swarm.faults import FaultPlanError
 from swarm.scenario import ScenarioError
 
 
@@ -114,7 +116,7 @@ def cmd_simulate(args) -> int:
     from swarm import reference
     from swarm.progress import Progress
     sc = _load(args)
-    out = Path(args.out)
+    out = prepare_out_dir(args.out)
     with Progress(sc.ticks, f"simulate {sc.name}") as bar:
         s = reference.simulate(sc, out, progress=lambda k, K: bar.advance() if k % 10 == 0 or k == K else None)
     s.pop("_arrays", None)
@@ -179,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except ScenarioError as exc:
+    except (ScenarioError, FaultPlanError, UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

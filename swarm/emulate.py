@@ -82,6 +82,8 @@ def world_main(scenario: str, sets: list[str], *, run: str, out: str, connect: l
                faults_file: str | None = None, fault_specs: list[str] = (), no_recording: bool = False) -> int:
     """Run the world process; returns an exit code.  Results are always written."""
     sc = load_scenario(scenario, sets, seed)
+    from swarm.errors import prepare_out_dir
+    prepare_out_dir(out)  # before the run, not at its end
     signal.signal(signal.SIGTERM, _raise_stop)
     from world.world import World
     from swarm import faults_runtime
@@ -142,7 +144,6 @@ def _live_logger(sc, run, out, mode, viewer, web):
         meta = RunMeta(scenario=sc.name, run_id=run, N=sc.n, D=sc.dim, plant=sc.plant, dt=sc.dt,
                        edges=sc.edges, desired=sc.desired, target=sc.target_points,
                        footprint_radius=sc.robot.footprint_radius_m, arena=sc.arena, mode=mode)
-        Path(out).mkdir(parents=True, exist_ok=True)
         logger = RunLogger(meta, rrd_path=Path(out) / "recording.rrd", spawn_viewer=viewer, web=web,
                            realtime=(mode == "realtime"))
         url = getattr(logger, "web_url", None)

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from swarm.emulate import EXIT_INT, EXIT_OK, load_scenario
+from swarm.errors import UsageError, prepare_out_dir
 
 
 def _preexec() -> None:  # runs in the child between fork and exec
@@ -121,7 +122,7 @@ def runtime_policy() -> str:
     deadlocks one (measured; docs/architecture.md)."""
     policy = os.environ.get("SWARM_ZENOH_RUNTIME", "agents")
     if policy not in ("agents", "compact", "default"):
-        raise ValueError(f"SWARM_ZENOH_RUNTIME = {policy!r}: expected agents, compact or default")
+        raise UsageError(f"SWARM_ZENOH_RUNTIME = {policy!r}: expected agents, compact or default")
     return policy
 
 
@@ -245,13 +246,12 @@ def run(scenario: str = "paper-complete", *, sets: list[str] = (), mode: str = "
     from swarm.faults_runtime import load_plan
     plan = load_plan(sc, faults_file, fault_specs)  # fail fast on a bad plan, before any process starts
     if secure and plan.process:
-        raise ValueError("--secure with process faults is not supported: the launcher's fault injector "
+        raise UsageError("--secure with process faults is not supported: the launcher's fault injector "
                          "has no place in the access-control list")
     if secure and connect:
-        raise ValueError("--secure starts its own router; it cannot be combined with --connect")
+        raise UsageError("--secure starts its own router; it cannot be combined with --connect")
     run_name = run_name or default_run_name(scenario)
-    out_dir = Path(out) if out else Path("runs") / run_name
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = prepare_out_dir(out if out else Path("runs") / run_name)
     from swarm.transport.zenoh_backend import free_tcp_endpoint
     endpoint = connect or free_tcp_endpoint("127.0.0.1")
     common = [scenario, "--run", run_name, "--mode", mode]

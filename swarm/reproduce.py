@@ -18,6 +18,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+from swarm.errors import prepare_out_dir
 from swarm.progress import Progress
 
 # Table I (Robotarium, 6 robots; T = 50 s = 1520 ticks).  PT with Ts = dt
@@ -196,8 +197,7 @@ def reproduce(which: str, out_dir: str | Path, *, workers: int | None = None,
     tables = WHICH if which == "all" else (which,)
     for t in tables:
         configs(t)  # validates names
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_out_dir(out_dir)
     jobs = [(t, cfg, scen, sets, list(extra_sets)) for t in tables for cfg, scen, sets, _ in configs(t)]
     # The long runs first keeps both cores busy to the end.
     jobs.sort(key=lambda j: (j[2] != "paper-sphere-200", "ticks=3040" not in j[3]))

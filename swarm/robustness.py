@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from swarm.errors import prepare_out_dir
 from swarm.progress import Progress
 
 
@@ -68,8 +69,7 @@ def sweep(scenario_name: str, drops: list[float], delays: list[float], seeds: in
             raise SystemExit(f"error: --delay {d}: delays are whole ticks >= 0")
     if seeds < 1:
         raise SystemExit(f"error: --seeds {seeds}: need at least one seed")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_out_dir(out_dir)
     jobs = [(scenario_name, tuple(sets), p, d, s, emulate, str(out)) for p in drops for d in delays for s in range(seeds)]
     rows: list[dict] = []
     workers = 1 if emulate else (workers or min(len(jobs), os.cpu_count() or 1))

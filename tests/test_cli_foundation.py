@@ -190,3 +190,42 @@ def test_reproduce_sphere(tmp_path, capsys):
     # the ET controller is nearly as good as PT every tick, with far fewer updates (Fig. 7)
     assert rows["et"]["F_T"] <= rows["pt-1"]["F_T"]
     assert rows["et"]["tau"] < 0.8 * rows["pt-0.05"]["tau"]
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "small-triangle", "--out", "{f}"],
+    ["run", "small-triangle", "--out", "{f}"],
+    ["world", "small-triangle", "--listen", "tcp/127.0.0.1:0", "--run", "x", "--out", "{f}"],
+    ["reproduce", "table1", "--out", "{f}"],
+    ["robustness", "small-triangle", "--out", "{f}"],
+    ["simulate", "small-triangle", "--out", "{f}/sub"],
+    ["bench", "--quick", "--out", "{f}/bench.json"],
+])
+def test_an_out_path_that_is_a_file_is_a_clear_error_before_anything_runs(argv, tmp_path, capsys, monkeypatch):
+    """A file where a run directory should go is refused up front, naming --out; no run starts."""
+    monkeypatch.chdir(tmp_path)
+    f = tmp_path / "a-file"
+    f.write_text("keep me\n")
+    assert main([a.replace("{f}", str(f)) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert "error: --out" in err and str(f) in err and "Traceback" not in err
+    assert f.read_text() == "keep me\n"
+    assert not (tmp_path / "runs").exists()
+
+
+def test_bench_out_that_is_a_directory_is_refused(tmp_path, capsys):
+    assert main(["bench", "--quick", "--out", str(tmp_path)]) == 2
+    assert "is a directory; give a FILE.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["run", "--secure", "--connect", "tcp/127.0.0.1:1"], "cannot be combined with --connect"),
+    (["run", "--secure", "--fault", "kill 1 at 5"], "--secure with process faults is not supported"),
+    (["run", "--fault", "bogus"], "--fault 'bogus': token 1 'bogus': unknown fault"),
+])
+def test_launcher_flag_errors_exit_2_without_a_traceback(argv, fragment, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and fragment in err
+    assert not (tmp_path / "runs").exists()

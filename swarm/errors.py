@@ -1,0 +1,35 @@
+"""Errors a user can fix, and the one check every command runs on its output directory.
+
+The command line prints these as ``error: <message>`` and exits 2, without a
+traceback: they name the flag or value that was wrong.  :class:`ScenarioError`
+(a bad scenario) and :class:`swarm.faults.FaultPlanError` (a bad fault plan) are
+the other two kinds; everything else that escapes is a bug and keeps its
+traceback.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["UsageError", "prepare_out_dir"]
+
+
+class UsageError(ValueError):
+    """A flag, an environment variable or a path that cannot be used as given."""
+
+
+def prepare_out_dir(path: str | Path, flag: str = "--out") -> Path:
+    """Create ``path`` (and its parents) as a writable directory, or raise a
+    :class:`UsageError` that names ``flag`` and says why not.  Called before a
+    run starts, so that a bad path costs nothing rather than the run's results."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"{flag} {str(path)!r}: exists and is not a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{flag} {str(path)!r}: cannot create the directory ({exc.strerror or exc})") from None
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {str(path)!r}: the directory is not writable")
+    return p
