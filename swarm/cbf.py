@@ -121,10 +121,18 @@ def feasible_one(u: Sequence[float], r: Sequence[Sequence[float]], delta_min: fl
                  u_max: float, delta2: Sequence[float]) -> bool:
     """Whether one agent's input ``u`` satisfies its constraints r_ij·u ≤ γh_ij³ (to
     :data:`FEAS_TOL`) and the box |u| ≤ u_max; ``delta2`` are the ‖r_ij‖²."""
+    dim = len(u)
+    if dim in (2, 3):
+        u0, u1, u2 = (*u, 0.0)[:3]
     for row, b in zip(r, constraint_bounds_one(delta2, delta_min, gamma)):
-        lhs = row[0] * u[0]
-        for c in range(1, len(u)):
-            lhs = lhs + row[c] * u[c]
+        if dim == 2:                     # the same operations, unrolled for D = 2 and 3
+            lhs = row[0] * u0 + row[1] * u1
+        elif dim == 3:
+            lhs = row[0] * u0 + row[1] * u1 + row[2] * u2
+        else:
+            lhs = row[0] * u[0]
+            for c in range(1, dim):
+                lhs = lhs + row[c] * u[c]
         ab = abs(b)
         if not lhs <= b + FEAS_TOL * (ab if not ab < 1.0 else 1.0):   # max(1, |b|), NaN as numpy's
             return False

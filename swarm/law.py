@@ -109,6 +109,13 @@ def _sqrt(x: float) -> float:
 
 def sq_norm_one(v: Floats) -> float:
     """‖v‖², components added in order."""
+    n = len(v)
+    if n == 2:
+        x, y = v
+        return x * x + y * y
+    if n == 3:
+        x, y, z = v
+        return x * x + y * y + z * z
     acc = v[0] * v[0]
     for c in v[1:]:
         acc = acc + c * c
@@ -117,7 +124,19 @@ def sq_norm_one(v: Floats) -> float:
 
 def z_vector_one(r: Sequence[Floats], d_ij: Floats) -> list[float]:
     """z_i = Σ_j D_ij (x_i − x_j) = Σ_j D_ij (−r_ij), slot by slot (D floats; m ≥ 1)."""
-    d0 = d_ij[0]
+    d0, dim = d_ij[0], len(r[0])
+    if dim == 2:                         # the same operations, unrolled for D = 2 and 3
+        (zx, zy) = r[0]
+        zx, zy = d0 * -zx, d0 * -zy
+        for ds, (rx, ry) in zip(d_ij[1:], r[1:]):
+            zx, zy = zx + ds * -rx, zy + ds * -ry
+        return [zx, zy]
+    if dim == 3:
+        (zx, zy, zz) = r[0]
+        zx, zy, zz = d0 * -zx, d0 * -zy, d0 * -zz
+        for ds, (rx, ry, rz) in zip(d_ij[1:], r[1:]):
+            zx, zy, zz = zx + ds * -rx, zy + ds * -ry, zz + ds * -rz
+        return [zx, zy, zz]
     z = [d0 * -c for c in r[0]]
     for ds, rs in zip(d_ij[1:], r[1:]):
         z = [a + ds * -c for a, c in zip(z, rs)]
@@ -192,15 +211,41 @@ def event_distr_one(p: Floats, r: Sequence[Floats], dd2: Floats, mem_self: Float
     s3 = sum_delta3_one(delta2, delta)
     beta_i = beta_one(z_norm, s3, b_term_one(delta, d_ij, s3), sigma)
     thr = trigger_threshold_one(beta_i, delta)
-    lhs = []
+    lhs = _lhs(p, r, mem_nbr, e_i)
+    fires = any(a >= b for a, b in zip(lhs, thr))
+    return AgentTrigger(fires, _max(lhs), _min(thr), e_norm, beta_i, z_norm)
+
+
+def _lhs(p: Floats, r: Sequence[Floats], mem_nbr: Sequence[Floats], e_i: Floats) -> list[float]:
+    """‖e_j − e_i‖ per neighbour, with e_j − e_i = (p_j(t_kj) − (p_i + r_ij)) − e_i component-wise."""
+    sqrt = math.sqrt
+    if len(p) == 2:                      # the same operations, unrolled for D = 2 and 3
+        px, py = p
+        ex, ey = e_i
+        out = []
+        for (mx, my), (rx, ry) in zip(mem_nbr, r):
+            x = (mx - (px + rx)) - ex
+            y = (my - (py + ry)) - ey
+            out.append(sqrt(x * x + y * y))
+        return out
+    if len(p) == 3:
+        px, py, pz = p
+        ex, ey, ez = e_i
+        out = []
+        for (mx, my, mz), (rx, ry, rz) in zip(mem_nbr, r):
+            x = (mx - (px + rx)) - ex
+            y = (my - (py + ry)) - ey
+            z = (mz - (pz + rz)) - ez
+            out.append(sqrt(x * x + y * y + z * z))
+        return out
+    out = []
     for mn, rs in zip(mem_nbr, r):
         acc = None
         for m_c, p_c, r_c, e_c in zip(mn, p, rs, e_i):
-            x = (m_c - (p_c + r_c)) - e_c        # e_j − e_i, component c
+            x = (m_c - (p_c + r_c)) - e_c
             acc = x * x if acc is None else acc + x * x
-        lhs.append(math.sqrt(acc))
-    fires = any(a >= b for a, b in zip(lhs, thr))
-    return AgentTrigger(fires, _max(lhs), _min(thr), e_norm, beta_i, z_norm)
+        out.append(sqrt(acc))
+    return out
 
 
 def _max(v: list[float]) -> float:
@@ -220,13 +265,35 @@ def nominal_control_one(mem_self: Floats, mem_nbr: Sequence[Floats], dd2: Floats
 
     for one agent, with δ_ij = ‖x_j(t_kj) − x_i(t_ki)‖ from its memories.  Returns D floats [m/s].
     """
+    if not mem_nbr:
+        return [-alpha * 0.0 for _ in mem_self]
+    if len(mem_self) == 2:               # the same operations, unrolled for D = 2 and 3
+        sx, sy = mem_self
+        ax = ay = None
+        for (mx, my), d2 in zip(mem_nbr, dd2):
+            x, y = sx - mx, sy - my                        # x_i(t_ki) − x_j(t_kj)
+            d = (x * x + y * y) - d2
+            if ax is None:
+                ax, ay = d * x, d * y
+            else:
+                ax, ay = ax + d * x, ay + d * y
+        return [-alpha * ax, -alpha * ay]
+    if len(mem_self) == 3:
+        sx, sy, sz = mem_self
+        ax = ay = az = None
+        for (mx, my, mz), d2 in zip(mem_nbr, dd2):
+            x, y, z = sx - mx, sy - my, sz - mz
+            d = (x * x + y * y + z * z) - d2
+            if ax is None:
+                ax, ay, az = d * x, d * y, d * z
+            else:
+                ax, ay, az = ax + d * x, ay + d * y, az + d * z
+        return [-alpha * ax, -alpha * ay, -alpha * az]
     acc = None
     for mn, d2 in zip(mem_nbr, dd2):
         diff = [a - b for a, b in zip(mem_self, mn)]       # x_i(t_ki) − x_j(t_kj)
         d = sq_norm_one(diff) - d2
         acc = [d * c for c in diff] if acc is None else [a + d * c for a, c in zip(acc, diff)]
-    if acc is None:
-        return [-alpha * 0.0 for _ in mem_self]
     return [-alpha * a for a in acc]
 
 

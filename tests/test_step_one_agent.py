@@ -109,6 +109,73 @@ def test_batch_views_are_the_one_agent_functions_bit_for_bit(a, m, dim, seed):
     assert np.array_equal(full.lhs, law.event_distr(p, r, np.ones((a, m), bool), dd2, ms, mn, 0.8).lhs)
 
 
+def _loop_sq_norm(v):
+    acc = v[0] * v[0]
+    for c in v[1:]:
+        acc = acc + c * c
+    return acc
+
+
+def _loop_z(r, d_ij):
+    z = [d_ij[0] * -c for c in r[0]]
+    for ds, rs in zip(d_ij[1:], r[1:]):
+        z = [a + ds * -c for a, c in zip(z, rs)]
+    return z
+
+
+def _loop_lhs(p, r, mem_nbr, e_i):
+    out = []
+    for mn, rs in zip(mem_nbr, r):
+        acc = None
+        for m_c, p_c, r_c, e_c in zip(mn, p, rs, e_i):
+            x = (m_c - (p_c + r_c)) - e_c
+            acc = x * x if acc is None else acc + x * x
+        out.append(math.sqrt(acc))
+    return out
+
+
+def _loop_nominal(mem_self, mem_nbr, dd2, alpha):
+    acc = None
+    for mn, d2 in zip(mem_nbr, dd2):
+        diff = [a - b for a, b in zip(mem_self, mn)]
+        d = _loop_sq_norm(diff) - d2
+        acc = [d * c for c in diff] if acc is None else [a + d * c for a, c in zip(acc, diff)]
+    return [-alpha * a for a in acc]
+
+
+@settings(max_examples=150, deadline=None)
+@given(dim=st.integers(1, 4), m=st.integers(1, 9), seed=st.integers(0, 2**32 - 1))
+def test_unrolled_d2_d3_paths_are_the_generic_loop_bit_for_bit(dim, m, seed):
+    """sq_norm_one, z_vector_one, the trigger's left-hand side and nominal_control_one
+    unroll D = 2 and 3 for speed: the same operations in the same order as the
+    component loop (written out here), so every bit agrees — the emulator and the
+    reference stay equal whatever the dimension."""
+    rng = np.random.default_rng(seed)
+    scale = 10.0 ** rng.integers(-6, 4)
+    p = (scale * rng.normal(size=dim)).tolist()
+    r = (scale * rng.normal(size=(m, dim))).tolist()
+    mn = (scale * rng.normal(size=(m, dim))).tolist()
+    ms = (scale * rng.normal(size=dim)).tolist()
+    d_ij = rng.normal(size=m).tolist()
+    e_i = [a - b for a, b in zip(ms, p)]
+    for row in r:
+        assert law.sq_norm_one(row) == _loop_sq_norm(row)
+    assert law.z_vector_one(r, d_ij) == _loop_z(r, d_ij)
+    assert law._lhs(p, r, mn, e_i) == _loop_lhs(p, r, mn, e_i)
+    assert law.nominal_control_one(ms, mn, d_ij, 0.7) == _loop_nominal(ms, mn, d_ij, 0.7)
+    # feasible_one's r_ij·u, without tolerance: a bound of exactly the loop's value
+    # is met, one just below it is not — so the unrolled sum is the loop's, bit for bit
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cbf, "FEAS_TOL", 0.0)
+        for row in r:
+            lhs = row[0] * p[0]
+            for c in range(1, dim):
+                lhs = lhs + row[c] * p[c]
+            # δ_min = 0, δ² = 1: h = 1 and the bound γh³ is γ itself
+            assert cbf.feasible_one(p, [row], 0.0, lhs, math.inf, [1.0])
+            assert not cbf.feasible_one(p, [row], 0.0, math.nextafter(lhs, -math.inf), math.inf, [1.0])
+
+
 def test_ieee_answers_where_python_would_raise():
     """All neighbours on top of the agent: Σδ³ = 0, so B and β are NaN (numpy's 0/0), no exception;
     the trigger does not fire on NaN; huge values overflow to inf, not an error."""
