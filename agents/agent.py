@@ -21,7 +21,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -50,7 +50,7 @@ class AgentStats:
     sense_failures: int = 0
     sense_dropouts: int = 0
     out_of_range: int = 0
-    periods_s: list = field(default_factory=list)
+    periods: int = 0          #: realtime loop periods measured (each is sent with its cmd)
 
 
 class Agent:
@@ -84,7 +84,11 @@ class Agent:
         self._clock: "queue.SimpleQueue[dict | None]" = queue.SimpleQueue()
         self._cond = threading.Condition()
         self._inbox: dict[int, dict[int, int]] = {j: {} for j in self.nbrs}   # j -> seq -> tick
-        self._received: dict[int, set[int]] = {j: set() for j in self.nbrs}  # every seq ever received
+        # Seqs received from j and above _floor[j], the newest seq the controller has
+        # applied from j: anything at or below it can change nothing (the controller
+        # keeps the newest memory), so the set holds only events in flight and stays small.
+        self._received: dict[int, set[int]] = {j: set() for j in self.nbrs}
+        self._floor = {j: 0 for j in self.nbrs}
         self._pending: dict[tuple[int, int], int] = {}                       # announced, not yet received
         self._announced = {j: 0 for j in self.nbrs}
         self._awaited: set[tuple[int, int]] | None = None   # (sender, seq) _wait_events waits for
@@ -108,12 +112,17 @@ class Agent:
         m = self.dec.decode("event", payload, key, sender=j)
         if m is None or j not in self._inbox:
             return
+        seq = m["seq"]
         with self._cond:
-            if m["seq"] in self._received[j]:
+            received = self._received[j]
+            if seq in received:
                 return                  # a duplicate: applied once
-            self._received[j].add(m["seq"])
-            self._inbox[j][m["seq"]] = m["k"]
-            self._pending.pop((j, m["seq"]), None)
+            if seq > self._floor[j]:
+                received.add(seq)
+                self._inbox[j][seq] = m["k"]
+            # else: a duplicate of an applied event, or a late one overtaken by a
+            # newer: nothing to apply, but it is no longer awaited
+            self._pending.pop((j, seq), None)
             awaited = self._awaited
             if awaited:
                 awaited.discard((j, m["seq"]))
@@ -218,7 +227,7 @@ class Agent:
                 a = ann[j]
                 if type(s) is not int or s <= a:
                     continue                     # nothing new from j (or not a seq)
-                for new in range(a + 1, s + 1):
+                for new in range(max(a, self._floor[j]) + 1, s + 1):
                     if new not in received[j]:
                         pending[(j, new)] = k
                 ann[j] = s
@@ -259,9 +268,18 @@ class Agent:
             items = [(j, s, t) for j, box in self._inbox.items() for s, t in box.items() if t + d <= k]
             for j, s, _ in items:
                 del self._inbox[j][s]
+        if not items:
+            return
+        ctl = self.ctl
         for j, s, t in sorted(items, key=lambda x: (x[1], x[0])):
-            if self.ctl.apply_events(j, s, t):
+            if ctl.apply_events(j, s, t):
                 self.stats.events_applied += 1
+        with self._cond:                 # forget what the controller has now seen past
+            for j in {j for j, _, _ in items}:
+                w = ctl.last_seq[ctl.slot_of[j]]
+                if w > self._floor[j]:
+                    self._floor[j] = w
+                    self._received[j] = {s for s in self._received[j] if s > w}
 
     def _publish_event(self, fired: bool, k: int) -> None:
         """A trigger after the first tick is an event {i, seq, k} for the neighbours."""
@@ -394,7 +412,7 @@ class Agent:
             now = time.monotonic()
             if last is not None:
                 self._period = now - last
-                self.stats.periods_s.append(self._period)
+                self.stats.periods += 1
             last = now
             sensed = self._sense_realtime()
             if sensed is not None:
@@ -431,14 +449,13 @@ class Agent:
         """Send the end-of-run statistics to the world (fault counters, loop stats)."""
         counters = getattr(self.t, "fault_counters", None)
         st = self.stats
-        periods = st.periods_s
         self.t.put(f"stats/{self.i}", msg.encode(
             "stats", i=self.i, faults=counters.to_dict() if counters is not None else {},
             agent={"ticks": st.ticks, "events_published": st.events_published,
                    "events_applied": st.events_applied, "event_wait_timeouts": st.event_wait_timeouts,
                    "sense_failures": st.sense_failures, "sense_dropouts": st.sense_dropouts,
                    "out_of_range": st.out_of_range,
-                   "periods": len(periods)},
+                   "periods": st.periods},
             messages=self.dec.to_dict()))
 
     def close(self) -> None:

@@ -96,6 +96,45 @@ def test_latency_changes_the_run():
 
 # ------------------------------------------------------------------ decoders
 
+def test_event_bookkeeping_stays_bounded_and_duplicates_stay_dropped():
+    """An agent remembers only the events in flight: seqs at or below the newest it
+    has applied from a neighbour are forgotten (PSS grew ≈ 120 kB per 1000 ticks
+    per agent before), yet a duplicate is still applied once, a late event
+    overtaken by a newer one is not applied but stops being awaited, and an
+    announcement of old seqs does not make the agent wait for them."""
+    from agents.agent import Agent
+    from swarm import messages as msg
+    sc = _load("paper-complete", ["ticks=50"])
+    a = Agent(sc, 0, None)
+    j = a.nbrs[0]
+    key = f"event/{j}"
+    p, r = [0.0, 0.0], [[1.0, 0.0] for _ in a.nbrs]
+    for k in range(2000):
+        a.ctl.sense(k, p, r)
+        ev = msg.encode("event", i=j, seq=k + 1, k=k)
+        a._on_event(key, ev)
+        a._on_event(key, ev)                      # a duplicate, before it is applied
+        a._apply_events(k)
+        a._on_event(key, ev)                      # and after
+    assert a.stats.events_applied == 2000
+    assert a.ctl.last_seq[a.ctl.slot_of[j]] == 2000
+    assert sum(map(len, a._received.values())) == 0 and not any(a._inbox.values())
+    # seq 2002 arrives before 2001 (reordered): 2002 applied, 2001 only un-awaited
+    a.ctl.sense(2000, p, r)
+    a._note_announced([0] * j + [2002] + [0] * (sc.n - j - 1), 2000)
+    assert set(a._pending) == {(j, 2001), (j, 2002)}
+    a._on_event(key, msg.encode("event", i=j, seq=2002, k=2000))
+    a._apply_events(2000)
+    a._on_event(key, msg.encode("event", i=j, seq=2001, k=2000))
+    a._apply_events(2000)
+    assert a.stats.events_applied == 2001 and not a._pending
+    assert a.ctl.last_seq[a.ctl.slot_of[j]] == 2002
+    # an announcement that reaches back below the floor waits for nothing old
+    a._announced[j] = 0
+    a._note_announced([0] * j + [2003] + [0] * (sc.n - j - 1), 2001)
+    assert set(a._pending) == {(j, 2003)}
+
+
 def test_decoder_rejects_and_counts_bad_messages():
     dec = messages.Decoder("test")
     good = messages.encode("event", i=3, seq=1, k=5)
