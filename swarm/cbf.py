@@ -31,7 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
-from swarm.law import sq_norm_one
+from swarm.law import dot, sq_norm
 
 #: Relative slack of the feasibility test: a constraint counts as violated
 #: when r·u exceeds γh³ by more than this times max(1, |γh³|).
@@ -140,37 +140,33 @@ def feasible_one(u: Sequence[float], r: Sequence[Sequence[float]], delta_min: fl
     return all(abs(c) <= lim for c in u)
 
 
-def _delta2(r: np.ndarray, delta2: np.ndarray | None) -> np.ndarray:
-    """‖r_ij‖² of a batch (as :func:`swarm.law.sq_norm_one` computes them), unless given."""
-    if delta2 is not None:
-        return np.asarray(delta2, dtype=float)
-    r = np.asarray(r, dtype=float)
-    return np.array([[sq_norm_one(row) for row in rows] for rows in r.tolist()], dtype=float).reshape(r.shape[:2])
-
-
 def constraint_rows(r: np.ndarray, mask: np.ndarray | None, delta_min: float, gamma: float,
                     delta2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rows ``a = r_ij`` and bounds ``b = γ h_ij³`` of a batch's CBF constraints a·u ≤ b.
 
     ``r`` (A, m, D) current relative positions (``delta2``: their squared norms,
-    if already computed); returns a (A, m, D), b (A, m) (:func:`constraint_bounds_one`
-    per agent; padded slots are bounded too and must be ignored by the caller).
+    if already computed); returns a (A, m, D), b (A, m): :func:`constraint_bounds_one`
+    per agent, vectorised (padded slots are bounded too and must be ignored by the caller).
     """
-    d2 = _delta2(r, delta2)
-    return r, np.array([constraint_bounds_one(row, delta_min, gamma) for row in d2.tolist()],
-                       dtype=float).reshape(d2.shape)
+    r = np.asarray(r, dtype=float)
+    dm2 = delta_min * delta_min
+    with np.errstate(all="ignore"):
+        h = (sq_norm(r) if delta2 is None else np.asarray(delta2, dtype=float)) - dm2
+        return r, gamma * (h * h * h)
 
 
 def feasible(u: np.ndarray, r: np.ndarray, mask: np.ndarray | None, delta_min: float, gamma: float,
              u_max: float, delta2: np.ndarray | None = None) -> np.ndarray:
-    """:func:`feasible_one` for each agent of a batch: ``u`` (A, D), ``r`` (A, m, D)
-    (``mask = None``: every slot is a neighbour)."""
-    d2 = _delta2(r, delta2).tolist()
-    U, R = np.asarray(u, dtype=float).tolist(), np.asarray(r, dtype=float).tolist()
-    m = np.shape(r)[1]
-    real = [list(range(m))] * len(U) if mask is None else [np.flatnonzero(row).tolist() for row in mask]
-    return np.array([feasible_one(U[i], [R[i][s] for s in idx], delta_min, gamma, u_max, [d2[i][s] for s in idx])
-                     for i, idx in enumerate(real)], dtype=bool)
+    """:func:`feasible_one` for each agent of a batch, vectorised: ``u`` (A, D),
+    ``r`` (A, m, D) (``mask = None``: every slot is a neighbour)."""
+    u = np.asarray(u, dtype=float)
+    a, b = constraint_rows(r, mask, delta_min, gamma, delta2)
+    with np.errstate(all="ignore"):
+        lhs = dot(a, u[:, None, :])
+        ok = lhs <= b + FEAS_TOL * np.maximum(1.0, np.abs(b))     # max(1, |b|) is NaN for NaN b
+        ok_box = (np.abs(u) <= u_max * (1.0 + FEAS_TOL)).all(axis=1)
+    ok_cbf = (ok if mask is None else ok | ~np.asarray(mask, dtype=bool)).all(axis=1)
+    return ok_cbf & ok_box
 
 
 @dataclass

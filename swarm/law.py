@@ -1,30 +1,33 @@
 """The paper's mathematics: D_ij, z_i, B_i, β_i, the trigger ``event_distr`` and
-the nominal law ``eq:distributed_ctrl_i``.
+the nominal law ``eq:distributed_ctrl_i``, for one agent and for a batch.
 
 **One agent's step** (:func:`event_distr_one`, :func:`nominal_control_one`)
-is the implementation: it takes one agent's own point, its m neighbours'
-relative positions and its memories as sequences of Python floats and writes
-the paper's sums Σ_j as loops in ascending neighbour order.  An agent process
-calls it for itself; the reference simulator calls it for each of its N agents
-(:class:`swarm.step.Controllers`), so both perform the very same floating-point
-operations in the same order — bitwise equal by construction.  Python floats
-are IEEE doubles and only correctly rounded operations are used (+, −, ×, ÷,
-√, |·|), with IEEE's answers where Python would raise (÷ 0, √ of a negative:
-:func:`_div`, :func:`_sqrt`).  For one agent with a handful of neighbours this
-is 3–4× faster than numpy, whose per-call cost dominates arrays of 2–40
-numbers (docs/architecture.md, "One control step, one implementation").
+takes one agent's own point, its m neighbours' relative positions and its
+memories as sequences of Python floats and writes the paper's sums Σ_j as
+loops in ascending neighbour order; an agent process calls it for itself.
+For one agent with a handful of neighbours this is 3–4× faster than numpy,
+whose per-call cost dominates arrays of 2–40 numbers.
 
-The **batch** functions (:func:`event_distr`, :func:`nominal_control`) take
-arrays for a batch of ``A`` agents with ``m`` neighbour slots:
+The **batch** functions (:func:`event_distr`, :func:`nominal_control`,
+:func:`z_vector`) are the reference simulator's N agents at once, on arrays
+for a batch of ``A`` agents with ``m`` neighbour slots:
 
 * ``r``      ``(A, m, D)`` relative positions r_ij = x_j − x_i (sensed),
 * ``mask``   ``(A, m)``    which slots hold a real neighbour (``None``: all),
-* ``dd2``    ``(A, m)``    desired squared distances δ̃_ij²,
+* ``dd2``    ``(A, m)``    desired squared distances δ̃_ij².
 
-and apply the one-agent step to each agent's real slots.  The metrics
-(:func:`formation_error`, :func:`lyapunov`) are vectorised numpy: they are
-computed by the world and the reference, never by an agent, and add in the
-same slot and component order (:func:`slot_sum`, :func:`sq_norm`).
+Both perform the very same floating-point operations in the same order, so
+every agent of a batch is bit for bit its agent process: Python floats and
+numpy's float64 are IEEE doubles, only correctly rounded operations are used
+(+, −, ×, ÷, √, |·|, with IEEE's answers where Python would raise: ÷ 0, √ of a
+negative, :func:`_div`, :func:`_sqrt`), sums go slot by slot and component by
+component, left to right, and a padded slot adds −0.0, the identity of IEEE
+addition (:func:`slot_sum`).  Only a NaN's sign bit may differ, which no
+decision or number ever sees.  tests/test_step_one_agent.py checks the two
+bit for bit on random batches with infinities, NaN and signed zeros, and the
+reference against agent-by-agent runs (docs/architecture.md, "One control
+step").  The metrics (:func:`formation_error`, :func:`lyapunov`) are computed
+by the world and the reference, never by an agent.
 """
 
 from __future__ import annotations
@@ -37,15 +40,17 @@ import numpy as np
 
 
 def slot_sum(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Σ over neighbour slots (axis 1) in slot order; masked slots contribute 0.
+    """Σ over neighbour slots (axis 1) in slot order; masked slots contribute −0.0.
 
     ``x`` is ``(A, m)`` or ``(A, m, D)``; returns ``(A,)`` or ``(A, D)``.
     ``mask = None``: every slot holds a neighbour (an agent's own batch; the
     same bits as an all-true mask, without the masking).
     ``np.add.accumulate`` adds strictly left to right (acc₀ = x₀, acc_s =
-    acc_{s−1} + x_s), so this is the slot-by-slot loop in one call.
+    acc_{s−1} + x_s), so this is the slot-by-slot loop in one call; −0.0 is
+    the exact identity of IEEE addition (x + −0.0 = x, signed zeros and NaN
+    included), so padding leaves the sum of the real slots bit for bit.
     """
-    xm = x if mask is None else np.where(mask.reshape(mask.shape + (1,) * (x.ndim - 2)), x, 0.0)
+    xm = x if mask is None else np.where(mask.reshape(mask.shape + (1,) * (x.ndim - 2)), x, -0.0)
     return np.add.accumulate(xm, axis=1)[:, -1]
 
 
@@ -298,20 +303,15 @@ def nominal_control_one(mem_self: Floats, mem_nbr: Sequence[Floats], dd2: Floats
 
 
 # ------------------------------------------------------------ batch of agents
-
-def _slots(mask: np.ndarray | None, a: int, m: int) -> list[list[int] | None]:
-    """Each agent's real slots (None: all m)."""
-    if mask is None:
-        return [None] * a
-    out = []
-    for row in np.asarray(mask, dtype=bool):
-        idx = np.flatnonzero(row).tolist()
-        out.append(None if len(idx) == m else idx)
-    return out
-
-
-def _take(rows: list, idx: list[int] | None) -> list:
-    return rows if idx is None else [rows[s] for s in idx]
+#
+# The reference simulator's N agents at once: the one-agent functions' very
+# operations, in the same order, on arrays — numpy's elementwise +, −, ×, ÷, √
+# and |·| on float64 are IEEE's correctly rounded operations, like Python's,
+# sums over slots and components go left to right (slot_sum, sq_norm), and a
+# padded slot adds −0.0, the exact identity of IEEE addition.  So every
+# element is bit for bit what the one-agent function computes for that agent
+# (tests/test_step_one_agent.py checks it on random batches, and the reference
+# against agent-by-agent runs), at numpy's speed for large N.
 
 
 @dataclass(frozen=True)
@@ -337,41 +337,53 @@ class TriggerTest:
 def event_distr(p: np.ndarray, r: np.ndarray, mask: np.ndarray | None, dd2: np.ndarray,
                 mem_self: np.ndarray, mem_nbr: np.ndarray, sigma: float | np.ndarray,
                 delta2: np.ndarray | None = None) -> TriggerTest:
-    """:func:`event_distr_one` for each agent of a batch (its real slots).
+    """:func:`event_distr_one` for each agent of a batch (its real slots), vectorised.
 
-    ``p`` (A, D), ``r`` (A, m, D), ``mask`` (A, m) or None, ``dd2`` (A, m),
-    ``mem_self`` (A, D), ``mem_nbr`` (A, m, D), ``sigma`` scalar or (A,),
-    ``delta2`` (A, m) if already computed.
+    ``p`` (A, D), ``r`` (A, m, D), ``mask`` (A, m) or None (every slot real),
+    ``dd2`` (A, m), ``mem_self`` (A, D), ``mem_nbr`` (A, m, D), ``sigma`` scalar
+    or (A,), ``delta2`` (A, m) = :func:`sq_norm` of ``r`` if already computed.
+    Padded slots may hold anything: they never reach the result.
     """
-    a, m = np.shape(dd2)
-    slots = _slots(mask, a, m)
-    sig = np.broadcast_to(np.asarray(sigma, dtype=float), (a,)).tolist()
-    P, R, DD, MS, MN = (np.asarray(x, dtype=float).tolist() for x in (p, r, dd2, mem_self, mem_nbr))
-    D2 = None if delta2 is None else np.asarray(delta2, dtype=float).tolist()
-    return TriggerTest.of([event_distr_one(P[i], _take(R[i], idx), _take(DD[i], idx), MS[i], _take(MN[i], idx),
-                                           sig[i], None if D2 is None else _take(D2[i], idx))
-                           for i, idx in enumerate(slots)])
+    p, r, dd2 = np.asarray(p, dtype=float), np.asarray(r, dtype=float), np.asarray(dd2, dtype=float)
+    mem_self, mem_nbr = np.asarray(mem_self, dtype=float), np.asarray(mem_nbr, dtype=float)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+    with np.errstate(all="ignore"):            # IEEE answers (inf, NaN), as the one-agent functions give
+        if delta2 is None:
+            delta2 = sq_norm(r)
+        delta2 = np.asarray(delta2, dtype=float)
+        delta = np.sqrt(delta2)
+        d_ij = distance_error(delta2, dd2)
+        z_norm = norm(z_vector(r, d_ij, mask))
+        s3 = slot_sum(delta2 * delta, mask)
+        b = 0.5 * (slot_sum(delta * np.abs(d_ij), mask) / s3 + 1.0)              # b_term_one
+        beta_i = np.asarray(sigma, dtype=float) * (np.sqrt(z_norm / s3 + b * b) - b)   # beta_one
+        thr = (np.sqrt(beta_i + 1.0) - 1.0)[:, None] * delta                     # trigger_threshold_one
+        e_i = mem_self - p
+        x = (mem_nbr - (p[:, None, :] + r)) - e_i[:, None, :]                   # e_j − e_i  (_lhs)
+        lhs = np.sqrt(sq_norm(x))
+        e_norm = np.sqrt(sq_norm(e_i))
+    fires = lhs >= thr
+    if mask is not None:
+        fires &= mask
+        lhs, thr = np.where(mask, lhs, 0.0), np.where(mask, thr, np.inf)
+    return TriggerTest(triggered=fires.any(axis=1), lhs=lhs.max(axis=1), threshold=thr.min(axis=1),
+                       e_norm=e_norm, beta=np.broadcast_to(beta_i, e_norm.shape).copy(), z_norm=z_norm)
 
 
 def z_vector(r: np.ndarray, d_ij: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     """:func:`z_vector_one` for each agent of a batch: ``r`` (A, m, D), ``d_ij`` (A, m); returns (A, D)."""
-    a, m, dim = np.shape(r)
-    R, DIJ = np.asarray(r, dtype=float).tolist(), np.asarray(d_ij, dtype=float).tolist()
-    out = []
-    for i, idx in enumerate(_slots(mask, a, m)):
-        rows = _take(R[i], idx)
-        out.append(z_vector_one(rows, _take(DIJ[i], idx)) if rows else [0.0] * dim)
-    return np.array(out, dtype=float).reshape(a, dim)
+    r, d_ij = np.asarray(r, dtype=float), np.asarray(d_ij, dtype=float)
+    return slot_sum(d_ij[..., None] * -r, mask)
 
 
 def nominal_control(mem_self: np.ndarray, mem_nbr: np.ndarray, mask: np.ndarray | None, dd2: np.ndarray,
                     alpha: float) -> np.ndarray:
-    """:func:`nominal_control_one` for each agent of a batch; returns (A, D) [m/s]."""
-    a, m = np.shape(dd2)
-    slots = _slots(mask, a, m)
-    MS, MN, DD = (np.asarray(x, dtype=float).tolist() for x in (mem_self, mem_nbr, dd2))
-    out = [nominal_control_one(MS[i], _take(MN[i], idx), _take(DD[i], idx), alpha) for i, idx in enumerate(slots)]
-    return np.array(out, dtype=float).reshape(np.shape(mem_self))
+    """:func:`nominal_control_one` for each agent of a batch, vectorised; returns (A, D) [m/s]."""
+    mem_self, mem_nbr = np.asarray(mem_self, dtype=float), np.asarray(mem_nbr, dtype=float)
+    diff = mem_self[:, None, :] - mem_nbr                       # x_i(t_ki) − x_j(t_kj)
+    d = sq_norm(diff) - np.asarray(dd2, dtype=float)
+    return -alpha * slot_sum(d[..., None] * diff, mask)
 
 
 def formation_error(r: np.ndarray, mask: np.ndarray, dd2: np.ndarray) -> float:

@@ -17,10 +17,10 @@ its methods are the phases of a lockstep round (DESIGN.md, "One control step"):
 
 The state holds only what an agent can know: its own senses, its memories of
 its neighbours' positions at their last triggers, the held inputs, as Python
-floats (see :mod:`swarm.law` for why).  :class:`Controllers` is the batch view
-the reference simulator uses — arrays in, arrays out — over N
-:class:`AgentController`, so the reference runs each agent's very step and the
-emulator reproduces it bit for bit.
+floats (see :mod:`swarm.law` for why).  :class:`Controllers` is the same state
+and the same phases for the reference simulator's N agents, vectorised over
+agents with the same floating-point operations in the same order, so the
+emulator reproduces the reference bit for bit (tests run the two side by side).
 """
 
 from __future__ import annotations
@@ -187,10 +187,15 @@ class StepOutcome:
 class Controllers:
     """A batch of agents' controllers (the reference simulator's N): arrays in, arrays out.
 
-    Each agent is an :class:`AgentController` — the agent process's very
-    step; this class only converts.  ``nbr`` (A, m) pads each agent's
-    neighbour ids to m slots with its own id (``mask`` False there), so that
-    ``x[nbr] − x[:, None]`` gives the relative positions of all in one go.
+    The state and the phases of N :class:`AgentController`, vectorised over
+    agents: the same floating-point operations in the same order (the batch
+    functions of :mod:`swarm.law` and :mod:`swarm.cbf`, each agent's own warm
+    OSQP workspace called at the same ticks with the same data), so every agent
+    of the batch is bit for bit the agent process's step, at numpy's speed for
+    large N (tests/test_step_one_agent.py and tests/test_reference.py run both
+    side by side).  ``nbr`` (A, m) pads each agent's neighbour ids to m slots
+    with its own id (``mask`` False there), so that ``x[nbr] − x[:, None]``
+    gives the relative positions of all in one go.
 
     Parameters
     ----------
@@ -206,81 +211,115 @@ class Controllers:
         self.params = params
         self.dim = dim
         a = len(self.ids)
+        if any(len(nb) == 0 for nb in neighbours):
+            raise ValueError("every agent needs at least one neighbour")
         m = max(1, max((len(v) for v in neighbours), default=0))
         self.nbr = np.zeros((a, m), dtype=np.int64)
         self.mask = np.zeros((a, m), dtype=bool)
         self.dd2 = np.zeros((a, m))
+        self.slot_of: list[dict[int, int]] = []
         for row, (nb, d2) in enumerate(zip(neighbours, desired_sq)):
             k = len(nb)
             self.nbr[row, :] = self.ids[row]
             self.nbr[row, :k] = nb
             self.mask[row, :k] = True
             self.dd2[row, :k] = d2
-        self.agents = [AgentController(i, nb, d2, dim, params)
-                       for i, nb, d2 in zip(self.ids.tolist(), neighbours, desired_sq)]
-        self._deg = [len(c.nbrs) for c in self.agents]
+            self.slot_of.append({int(j): s for s, j in enumerate(nb)})
+        #: the mask for the batch functions: None when every slot is a neighbour
+        self._m = None if self.mask.all() else self.mask
+        self.mem_self = np.zeros((a, dim))
+        self.mem_nbr = np.zeros((a, m, dim))
+        self.last_seq = np.full((a, m), -1, dtype=np.int64)   # newest event seq applied per slot
+        self.u_bar = np.zeros((a, dim))
+        self.u = np.zeros((a, dim))
+        self.qps = [cbf.CbfQp(dim, len(nb), params.u_max) for nb in neighbours]
+        self._buf: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # tick -> (p, p + r)
+        self.p = np.zeros((a, dim))
+        self.r = np.zeros((a, m, dim))
+        self.delta2 = np.zeros((a, m))
         self.k = -1
-        self._tests: list[law.AgentTrigger] = []
+        #: False until the first update: everyone triggers at tick 0 and takes
+        #: its memories from its sense
+        self.started = False
 
-    @property
-    def started(self) -> bool:
-        return all(c.started for c in self.agents)
-
-    @property
-    def u_bar(self) -> np.ndarray:
-        return np.array([c.u_bar for c in self.agents], dtype=float).reshape(len(self.agents), self.dim)
-
-    @property
-    def u(self) -> np.ndarray:
-        return np.array([c.u for c in self.agents], dtype=float).reshape(len(self.agents), self.dim)
-
-    @property
-    def r(self) -> np.ndarray:
-        """(A, m, D) the current sense (padding rows: 0)."""
-        out = np.zeros(self.nbr.shape + (self.dim,))
-        for row, c in enumerate(self.agents):
-            out[row, :len(c.r)] = c.r
-        return out
+    # -- phase 1 ---------------------------------------------------------
 
     def sense(self, k: int, p: np.ndarray, r: np.ndarray) -> None:
         """Store the tick-k sense: own p_i (A, D) and r_ij (A, m, D) (padding rows ignored)."""
         self.k = k
-        P, R = np.asarray(p, dtype=float).tolist(), np.asarray(r, dtype=float).tolist()
-        for c, pi, ri, deg in zip(self.agents, P, R, self._deg):
-            c.sense(k, pi, ri[:deg])
+        self.p = np.array(p, dtype=float)
+        self.r = np.array(r, dtype=float) if self._m is None else np.where(self.mask[..., None], r, 0.0)
+        self.delta2 = law.sq_norm(self.r)        # δ_ij², for the trigger and the CBF filter
+        self._buf[k] = (self.p, self.p[:, None, :] + self.r)   # p_j(t_k) as agent i sees it
+        for old in [t for t in self._buf if t <= k - self.params.sense_buffer]:
+            del self._buf[old]
 
     def trigger(self) -> law.TriggerTest:
-        """Evaluate every agent's trigger at the current tick."""
-        self._tests = [c.trigger() for c in self.agents]
-        return law.TriggerTest.of(self._tests)
+        """Evaluate every agent's trigger at the current tick (tick 0: everyone triggers)."""
+        prm = self.params
+        test = law.event_distr(self.p, self.r, self._m, self.dd2, self.mem_self, self.mem_nbr, prm.sigma,
+                               delta2=self.delta2)
+        if not self.started:
+            fired = np.ones(len(self.ids), dtype=bool)
+        elif prm.trigger == "periodic":
+            fired = np.full(len(self.ids), self.k % prm.period_ticks == 0)
+        else:
+            return test                          # the distributed trigger decides
+        return law.TriggerTest(triggered=fired, lhs=test.lhs, threshold=test.threshold,
+                               e_norm=test.e_norm, beta=test.beta, z_norm=test.z_norm)
+
+    # -- phase 2 ---------------------------------------------------------
 
     def apply_events(self, row: int, sender: int, seq: int, tick: int) -> bool:
         """Agent ``row``'s :meth:`AgentController.apply_events`."""
-        return self.agents[row].apply_events(sender, seq, tick)
+        slot = self.slot_of[row].get(int(sender))
+        if slot is None or seq <= self.last_seq[row, slot]:
+            return False
+        entry = self._buf.get(int(tick))
+        self.last_seq[row, slot] = seq
+        if entry is None:          # older than the buffer: keep the stale memory
+            return False
+        self.mem_nbr[row, slot] = entry[1][row, slot]
+        return True
 
     def apply_event_mask(self, fired_slots: np.ndarray, tick: int) -> None:
         """Apply the events of tick ``tick`` of the neighbours in ``fired_slots`` (A, m)."""
         sel = np.asarray(fired_slots, dtype=bool) & self.mask
-        for row, slot in np.argwhere(sel).tolist():
-            c = self.agents[row]
-            c.apply_events(c.nbrs[slot], c.last_seq[slot] + 1, tick)
+        if sel.any():
+            self.last_seq[sel] += 1
+            entry = self._buf.get(int(tick))
+            if entry is not None:
+                self.mem_nbr[sel] = entry[1][sel]
 
     def update(self, triggered: np.ndarray) -> StepOutcome:
-        """Every agent's :meth:`AgentController.update`."""
-        trig = np.asarray(triggered, dtype=bool).tolist()
-        outs = [c.update(t) for c, t in zip(self.agents, trig)]
-        a = len(outs)
-        return StepOutcome(u=np.array([o.u for o in outs], dtype=float).reshape(a, self.dim),
-                           tau1=np.array([o.tau1 for o in outs], dtype=bool),
-                           tau2=np.array([o.tau2 for o in outs], dtype=bool),
-                           qp_active=np.array([o.qp_active for o in outs], dtype=bool))
+        """Every agent's :meth:`AgentController.update`, vectorised."""
+        prm = self.params
+        triggered = np.asarray(triggered, dtype=bool)
+        any_trig = bool(triggered.any())
+        if not self.started:
+            self.mem_self = self.p.copy()
+            self.mem_nbr = self._buf[self.k][1].copy()
+            self.started = True
+        elif any_trig:
+            self.mem_self[triggered] = self.p[triggered]
+        if any_trig:
+            ub = law.nominal_control(self.mem_self, self.mem_nbr, self._m, self.dd2, prm.alpha)
+            self.u_bar[triggered] = ub[triggered]
+            self.u[triggered] = ub[triggered]
+        ok = cbf.feasible(self.u, self.r, self._m, prm.delta_min, prm.gamma, prm.u_max, self.delta2)
+        if not ok.all():
+            rows, bounds = cbf.constraint_rows(self.r, self._m, prm.delta_min, prm.gamma, self.delta2)
+            for a in np.flatnonzero(~ok):
+                deg = self.qps[a].deg
+                self.u[a] = self.qps[a].solve(self.u_bar[a].copy(), rows[a, :deg].copy(), bounds[a, :deg].copy())
+        qp_active = (self.u != self.u_bar).any(axis=1)
+        return StepOutcome(u=self.u.copy(), tau1=triggered.copy(), tau2=~ok & ~triggered, qp_active=qp_active)
 
     @property
     def qp_stats(self) -> cbf.QpStats:
         s = cbf.QpStats()
-        for c in self.agents:
-            q = c.qp.stats
-            s.solves += q.solves
-            s.fallbacks += q.fallbacks
-            s.infeasible += q.infeasible
+        for q in self.qps:
+            s.solves += q.stats.solves
+            s.fallbacks += q.stats.fallbacks
+            s.infeasible += q.stats.infeasible
         return s

@@ -78,35 +78,64 @@ def test_nominal_control_matches_the_paper(dim, m, seed):
 
 
 @settings(max_examples=80, deadline=None)
-@given(a=st.integers(1, 8), m=st.integers(1, 8), dim=st.sampled_from([2, 3]), seed=st.integers(0, 2**32 - 1))
-def test_batch_views_are_the_one_agent_functions_bit_for_bit(a, m, dim, seed):
-    """Padding slots (mask False, garbage values) change nothing; each row is its agent's call."""
+def _bits(x) -> list[int]:
+    """IEEE bit patterns, so that −0.0 differs from 0.0 and NaN equals NaN (of
+    any sign and payload: a NaN's bits never reach a decision or a number)."""
+    v = np.asarray(x, dtype=float).reshape(-1).copy()
+    v[np.isnan(v)] = np.nan
+    return v.view(np.int64).tolist()
+
+
+_SPECIAL = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1e-300, 1e300, -1e-300])
+
+
+@settings(max_examples=200, deadline=None)
+@given(a=st.integers(1, 8), m=st.integers(1, 8), dim=st.sampled_from([2, 3]), seed=st.integers(0, 2**32 - 1),
+       special=st.floats(0.0, 0.3))
+def test_batch_functions_are_the_one_agent_functions_bit_for_bit(a, m, dim, seed, special):
+    """The reference's vectorised batch functions and the agents' one-agent functions give the
+    same bits for every agent — NaN, ±inf and signed zeros included — and padding slots
+    (mask False, garbage values) change nothing."""
     rng = np.random.default_rng(seed)
     deg = rng.integers(1, m + 1, a)
     mask = np.arange(m)[None, :] < deg[:, None]
-    p = rng.uniform(-2, 2, (a, dim))
-    r = np.where(mask[..., None], rng.uniform(-2, 2, (a, m, dim)), 99.0)
-    dd2 = np.where(mask, rng.uniform(0.1, 2, (a, m)), 7.0)
-    ms = p + 0.1 * rng.normal(size=(a, dim))
-    mn = p[:, None] + r + 0.1 * rng.normal(size=(a, m, dim))
-    u = rng.uniform(-1, 1, (a, dim))
-    test = law.event_distr(p, r, mask, dd2, ms, mn, 0.8)
-    ub = law.nominal_control(ms, mn, mask, dd2, 0.4)
-    ok = cbf.feasible(u, r, mask, 0.3, 2.0, 0.9)
-    _, bounds = cbf.constraint_rows(r, mask, 0.3, 2.0)
+    scale = 10.0 ** rng.integers(-3, 3)
+
+    def draw(shape, lo=-2.0, hi=2.0):
+        x = scale * rng.uniform(lo, hi, shape)
+        hit = rng.random(shape) < special          # a share of IEEE's awkward values
+        return np.where(hit, rng.choice(_SPECIAL, shape), x)
+
+    with np.errstate(all="ignore"):
+        p = draw((a, dim))
+        r = np.where(mask[..., None], draw((a, m, dim)), 99.0)
+        dd2 = np.where(mask, np.abs(draw((a, m), 0.1, 2.0)), 7.0)
+        ms = p + 0.1 * scale * rng.normal(size=(a, dim))
+        mn = np.where(mask[..., None], p[:, None] + r + 0.1 * scale * rng.normal(size=(a, m, dim)), np.nan)
+        u = draw((a, dim), -1.0, 1.0)
+    with np.errstate(all="ignore"):
+        test = law.event_distr(p, r, mask, dd2, ms, mn, 0.8)
+        ub = law.nominal_control(ms, mn, mask, dd2, 0.4)
+        z = law.z_vector(r, law.sq_norm(r) - dd2, mask)
+        ok = cbf.feasible(u, r, mask, 0.3, 2.0, 0.9)
+        _, bounds = cbf.constraint_rows(r, mask, 0.3, 2.0)
     for i in range(a):
         k = int(deg[i])
-        one = law.event_distr_one(p[i].tolist(), r[i, :k].tolist(), dd2[i, :k].tolist(), ms[i].tolist(),
-                                  mn[i, :k].tolist(), 0.8)
-        assert (bool(test.triggered[i]), float(test.lhs[i]), float(test.threshold[i]), float(test.e_norm[i]),
-                float(test.beta[i]), float(test.z_norm[i])) == tuple(one)
-        assert ub[i].tolist() == law.nominal_control_one(ms[i].tolist(), mn[i, :k].tolist(), dd2[i, :k].tolist(), 0.4)
-        d2 = [law.sq_norm_one(row) for row in r[i, :k].tolist()]
-        assert bool(ok[i]) == cbf.feasible_one(u[i].tolist(), r[i, :k].tolist(), 0.3, 2.0, 0.9, d2)
-        assert bounds[i, :k].tolist() == cbf.constraint_bounds_one(d2, 0.3, 2.0)
+        ri, mni, ddi = r[i, :k].tolist(), mn[i, :k].tolist(), dd2[i, :k].tolist()
+        one = law.event_distr_one(p[i].tolist(), ri, ddi, ms[i].tolist(), mni, 0.8)
+        assert bool(test.triggered[i]) == one.triggered
+        assert _bits([test.lhs[i], test.threshold[i], test.e_norm[i], test.beta[i], test.z_norm[i]]) == \
+            _bits([one.lhs, one.threshold, one.e_norm, one.beta, one.z_norm])
+        assert _bits(ub[i]) == _bits(law.nominal_control_one(ms[i].tolist(), mni, ddi, 0.4))
+        d2 = [law.sq_norm_one(row) for row in ri]
+        assert _bits(z[i]) == _bits(law.z_vector_one(ri, [x - y for x, y in zip(d2, ddi)]))
+        assert bool(ok[i]) == cbf.feasible_one(u[i].tolist(), ri, 0.3, 2.0, 0.9, d2)
+        assert _bits(bounds[i, :k]) == _bits(cbf.constraint_bounds_one(d2, 0.3, 2.0))
     # without a mask: every slot is a neighbour
-    full = law.event_distr(p, r, None, dd2, ms, mn, 0.8)
-    assert np.array_equal(full.lhs, law.event_distr(p, r, np.ones((a, m), bool), dd2, ms, mn, 0.8).lhs)
+    with np.errstate(all="ignore"):
+        full = law.event_distr(p, r, None, dd2, ms, mn, 0.8)
+        masked = law.event_distr(p, r, np.ones((a, m), bool), dd2, ms, mn, 0.8)
+    assert _bits(full.lhs) == _bits(masked.lhs) and _bits(full.beta) == _bits(masked.beta)
 
 
 def _loop_sq_norm(v):
