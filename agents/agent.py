@@ -125,7 +125,7 @@ class Agent:
             self._pending.pop((j, seq), None)
             awaited = self._awaited
             if awaited:
-                awaited.discard((j, m["seq"]))
+                awaited.discard((j, seq))
                 if not awaited:
                     self._cond.notify_all()     # wake the waiter once, when its last event is in
 

@@ -122,8 +122,10 @@ def feasible_one(u: Sequence[float], r: Sequence[Sequence[float]], delta_min: fl
     """Whether one agent's input ``u`` satisfies its constraints r_ij·u ≤ γh_ij³ (to
     :data:`FEAS_TOL`) and the box |u| ≤ u_max; ``delta2`` are the ‖r_ij‖²."""
     dim = len(u)
-    if dim in (2, 3):
-        u0, u1, u2 = (*u, 0.0)[:3]
+    if dim == 2:
+        u0, u1 = u
+    elif dim == 3:
+        u0, u1, u2 = u
     for row, b in zip(r, constraint_bounds_one(delta2, delta_min, gamma)):
         if dim == 2:                     # the same operations, unrolled for D = 2 and 3
             lhs = row[0] * u0 + row[1] * u1

@@ -98,8 +98,12 @@ _INF = math.inf
 _NAN = math.nan
 
 
-def _div(a: float, b: float) -> float:
-    """a / b with IEEE semantics (±inf or NaN for b = 0, where Python raises)."""
+def _div(a, b):
+    """a / b with IEEE semantics (±inf or NaN for b = 0, where Python raises);
+    numpy arrays divide elementwise, the same operation (callers silence numpy's
+    warnings with ``np.errstate``)."""
+    if isinstance(b, np.ndarray) or isinstance(a, np.ndarray):
+        return a / b
     if b != 0.0:
         return a / b
     if a != a or a == 0.0:
@@ -107,8 +111,10 @@ def _div(a: float, b: float) -> float:
     return math.copysign(_INF, a) * math.copysign(1.0, b)
 
 
-def _sqrt(x: float) -> float:
-    """√x with IEEE semantics (NaN for x < 0, where Python raises)."""
+def _sqrt(x):
+    """√x with IEEE semantics (NaN for x < 0, where Python raises); arrays elementwise."""
+    if isinstance(x, np.ndarray):
+        return np.sqrt(x)
     return math.sqrt(x) if x >= 0.0 else _NAN
 
 
@@ -161,7 +167,15 @@ def b_term_one(delta: Floats, d_ij: Floats, sum_delta3: float) -> float:
     acc = delta[0] * abs(d_ij[0])
     for a, b in zip(delta[1:], d_ij[1:]):
         acc = acc + a * abs(b)
-    return 0.5 * (_div(acc, sum_delta3) + 1.0)
+    return b_of_sums(acc, sum_delta3)
+
+
+# The per-agent scalar steps below take floats (an agent) or arrays over agents
+# (the reference's batch): one formula for both shapes.
+
+def b_of_sums(sum_delta_d: float, sum_delta3: float) -> float:
+    """B_i from its two sums: ½ (Σ_j δ_ij |D_ij| / Σ_j δ_ij³ + 1)."""
+    return 0.5 * (_div(sum_delta_d, sum_delta3) + 1.0)
 
 
 def beta_one(z_norm: float, sum_delta3: float, b: float, sigma: float) -> float:
@@ -169,9 +183,14 @@ def beta_one(z_norm: float, sum_delta3: float, b: float, sigma: float) -> float:
     return sigma * (_sqrt(_div(z_norm, sum_delta3) + b * b) - b)
 
 
+def threshold_factor(beta_i: float) -> float:
+    """√(β_i + 1) − 1, the factor of δ_ij in the trigger's threshold."""
+    return _sqrt(beta_i + 1.0) - 1.0
+
+
 def trigger_threshold_one(beta_i: float, delta: Floats) -> list[float]:
     """Right-hand side of ``event_distr`` per neighbour: (√(β_i + 1) − 1) δ_ij."""
-    f = _sqrt(beta_i + 1.0) - 1.0
+    f = threshold_factor(beta_i)
     return [f * d for d in delta]
 
 
@@ -356,9 +375,9 @@ def event_distr(p: np.ndarray, r: np.ndarray, mask: np.ndarray | None, dd2: np.n
         d_ij = distance_error(delta2, dd2)
         z_norm = norm(z_vector(r, d_ij, mask))
         s3 = slot_sum(delta2 * delta, mask)
-        b = 0.5 * (slot_sum(delta * np.abs(d_ij), mask) / s3 + 1.0)              # b_term_one
-        beta_i = np.asarray(sigma, dtype=float) * (np.sqrt(z_norm / s3 + b * b) - b)   # beta_one
-        thr = (np.sqrt(beta_i + 1.0) - 1.0)[:, None] * delta                     # trigger_threshold_one
+        b = b_of_sums(slot_sum(delta * np.abs(d_ij), mask), s3)
+        beta_i = beta_one(z_norm, s3, b, np.asarray(sigma, dtype=float))
+        thr = threshold_factor(beta_i)[:, None] * delta
         e_i = mem_self - p
         x = (mem_nbr - (p[:, None, :] + r)) - e_i[:, None, :]                   # e_j − e_i  (_lhs)
         lhs = np.sqrt(sq_norm(x))

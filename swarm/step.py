@@ -311,7 +311,7 @@ class Controllers:
             rows, bounds = cbf.constraint_rows(self.r, self._m, prm.delta_min, prm.gamma, self.delta2)
             for a in np.flatnonzero(~ok):
                 deg = self.qps[a].deg
-                self.u[a] = self.qps[a].solve(self.u_bar[a].copy(), rows[a, :deg].copy(), bounds[a, :deg].copy())
+                self.u[a] = self.qps[a].solve(self.u_bar[a], rows[a, :deg], bounds[a, :deg])
         qp_active = (self.u != self.u_bar).any(axis=1)
         return StepOutcome(u=self.u.copy(), tau1=triggered.copy(), tau2=~ok & ~triggered, qp_active=qp_active)
 
