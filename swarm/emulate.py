@@ -214,20 +214,20 @@ def agent_host_main(scenario: str, sets: list[str], *, ids: list[int], run: str,
     Every child is a real process with its own PID and its own Zenoh session,
     opened after the fork; the host reports ``AGENT <id> <pid>`` lines on
     stdout, waits for its children, and kills them if it is told to stop.
-    Forking from a warm interpreter (numpy, msgpack, the controller, but not
-    zenoh, see below) makes start-up fast and shares the interpreter's pages
-    (copy-on-write), which keeps PSS per agent small.
+    Forking from a warm interpreter (numpy, msgpack, the controller, the
+    ``zenoh`` module but no Zenoh session, see :func:`_prepare_fork`) makes
+    start-up fast and shares the interpreter's pages (copy-on-write), which
+    keeps PSS per agent small.
     """
     sc = load_scenario(scenario, sets, seed)     # validated once, inherited by the children
     import agents.agent  # noqa: F401  (warm imports shared by the children)
     import msgpack  # noqa: F401
     from swarm import faults_runtime
-    import swarm.transport.zenoh_backend  # noqa: F401  (imports zenoh lazily)
+    import swarm.transport.zenoh_backend  # noqa: F401
     plan = faults_runtime.load_plan(sc, faults_file, fault_specs)   # likewise loaded once
     _warm_controller(sc)
-    # Never import zenoh itself before forking: a child forked from a process
-    # that has loaded zenoh's native module loses messages and stalls (measured
-    # with eclipse-zenoh 1.10.2); each child imports it after the fork.
+    # Zenoh's module, yes (see _prepare_fork); a Zenoh *session*, never: its
+    # runtime's threads would not survive the fork.  Each child opens its own.
     def child(i: int) -> int:
         creds = str(Path(creds_dir) / f"agent-{i}.json") if creds_dir else None
         return agent_main(scenario, sets, agent_id=i, run=run, connect=connect, mode=mode, seed=seed,
@@ -307,24 +307,27 @@ def _prepare_fork():
 
     * import :mod:`swarm.launcher`, which :func:`open_transport` imports in
       every child (compiled from source when bytecode is not cached);
-    * map zenoh's native library (``dlopen``, relocations done once) without
-      importing the ``zenoh`` Python module, which each child still imports
-      after the fork (its constructors only record argv; no thread, no runtime);
+    * import the ``zenoh`` module: its native library mapped and relocated
+      once, its ~100 Python types built once.  Importing it is inert (no
+      thread, no socket, no runtime: Zenoh's runtime starts at the first
+      ``zenoh.open``, which each child does after the fork, reading its own
+      ``ZENOH_RUNTIME``).  Importing it in each child instead, even with the
+      library already mapped, cost each child 2.1 MB of private memory; PSS
+      per agent at N = 6 over long runs 10.9 -> 10.3 MB (docs/architecture.md,
+      "What the agent host does before forking");
     * ``malloc_trim(0)``: return the free pages of the C heap to the kernel, so
       the children do not inherit them;
     * resolve ``prctl`` for :func:`_die_with_parent`.
 
     Returns the ``prctl`` function (None where unavailable)."""
     import swarm.launcher  # noqa: F401
+    try:
+        import zenoh  # noqa: F401
+    except ImportError:  # pragma: no cover - then open_transport reports it in each child
+        pass
     prctl = None
     try:
         import ctypes
-        import importlib.util
-        spec = importlib.util.find_spec("zenoh")      # locates the package without importing it
-        if spec is not None and spec.origin:
-            so = Path(spec.origin).with_name("zenoh.abi3.so")
-            if so.exists():
-                ctypes.CDLL(str(so))
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         prctl = libc.prctl
         libc.malloc_trim(0)

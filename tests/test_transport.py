@@ -8,6 +8,7 @@ import itertools
 import logging
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -47,6 +48,27 @@ def test_import_does_not_load_zenoh() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=60)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_agent_host_imports_zenoh_before_forking_and_the_import_is_inert() -> None:
+    # The agent host imports zenoh once so that its children share the module
+    # (swarm.emulate._prepare_fork).  That is only safe while importing it
+    # starts nothing a fork would lose: no thread (a runtime starts at the
+    # first zenoh.open, in each child) and no socket.
+    code = ("import os, sys\n"
+            "from swarm.emulate import _prepare_fork\n"
+            "_prepare_fork()\n"
+            "fds = os.listdir('/proc/self/fd')\n"
+            "links = []\n"
+            "for f in fds:\n"
+            "    try: links.append(os.readlink('/proc/self/fd/' + f))\n"
+            "    except OSError: pass\n"
+            "print('zenoh' in sys.modules, len(os.listdir('/proc/self/task')),\n"
+            "      sum(link.startswith('socket:') for link in links))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60)
+    assert out.stdout.split() == ["True", "1", "0"]
 
 
 def test_memory_transport_is_a_transport(bus: MemoryBus) -> None:
