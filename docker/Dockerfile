@@ -6,7 +6,7 @@
 # dependencies; stage 2 installs them offline into a clean slim image that has
 # no compiler, no pip cache and no source tree, and runs as a non-root user.
 
-ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+ARG PYTHON_IMAGE=python:3.12-slim-bookworm
 
 FROM ${PYTHON_IMAGE} AS builder
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
@@ -17,7 +17,7 @@ COPY agents ./agents
 COPY world ./world
 COPY viz ./viz
 # The project wheel plus every dependency as a wheel (all ship manylinux
-# wheels for CPython 3.11, so nothing is compiled here either).
+# wheels for CPython 3.12, so nothing is compiled here either).
 RUN pip wheel --wheel-dir /wheels .
 
 FROM ${PYTHON_IMAGE} AS runtime

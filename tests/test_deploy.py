@@ -116,7 +116,7 @@ def _stages(text: str) -> list[dict]:
 
 def test_dockerfile_lint():
     text = DOCKERFILE.read_text()
-    assert re.search(r"ARG PYTHON_IMAGE=python:3\.11-slim", text)
+    assert re.search(r"ARG PYTHON_IMAGE=python:3\.12-slim", text)
     stages = _stages(text)
     assert len(stages) >= 2, "multi-stage"
     builder, final = stages[0], stages[-1]
