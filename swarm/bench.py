@@ -424,7 +424,8 @@ def cmd_bench(args) -> int:
                 compact_floor=args.compact_floor and not args.quick, repeat=args.repeat, out=out)
     print(table(doc["figures"]))
     m = doc["machine"]
-    print(f"\n{m['cpus']} CPUs, zenoh {m['eclipse_zenoh']}, runtime {m['zenoh_runtime']}, load average "
+    print(f"\n{m['cpus']} CPUs, Python {m.get('python', '?')}, zenoh {m['eclipse_zenoh']}, "
+          f"runtime {m['zenoh_runtime']}, load average "
           f"{m['loadavg_start'][0]:.1f} → {m['loadavg_end'][0]:.1f}; {doc['wall_s']:.0f} s; written to {out}")
     if m["loadavg_start"][0] > (m["cpus"] or 1) or m["loadavg_end"][0] > (m["cpus"] or 1):
         print("warning: the machine was busy (load average above the CPU count): rates are pessimistic",

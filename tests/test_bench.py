@@ -115,3 +115,31 @@ def test_figures_table_marks_targets():
     assert rows["startup_s"]["met"] is None          # the startup target is set for N = 200 only
     text = bench.table(bench.figures(res))
     assert "ratio_emulator_floor" in text and "NO" in text and "yes" in text
+
+
+@pytest.mark.multiprocess
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0 or not Path("/proc/kpagecount").exists(),
+                    reason="page frame numbers need root and /proc/kpagecount")
+def test_agent_memory_breakdown_adds_up(tmp_path):
+    """bench/agent_memory.py: per-mapping figures that add up, and the run it started is gone."""
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "agent_memory.py"), "--at", "3", "--words",
+                           "--scenario", "paper-cycle", "--top", "40"],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith("paper-cycle: 6 agents")
+    header = lines[1].split()
+    assert header[:6] == ["mapping", "rss", "pss", "private", "cow", "new"]
+    total = dict(zip(header[1:], map(float, lines[-1].split()[-8:])))
+    assert lines[-1].startswith("all mappings")
+    # Private pages are either copies of the host's or new; copies split by changed words.
+    assert abs(total["private"] - total["cow"] - total["new"]) <= 1
+    assert abs(total["cow"] - total["cow<=3w"] - total["cow<100w"] - total["cow>=100w"]) <= 1
+    assert 0 < total["private"] < total["pss"] < total["rss"]
+    assert 2_000 < total["pss"] < 40_000          # kB per agent: a live Python process, not nothing
+    rows = {ln.split()[0]: ln for ln in lines[2:-1]}
+    assert "[heap]" in rows and "[anon]" in rows
+    # No process of that run is left (the script stops it and waits).
+    leftover = subprocess.run(["pgrep", "-f", f"swarm.cli run paper-cycle --set ticks=100000"],
+                              capture_output=True, text=True)
+    assert leftover.stdout.strip() == ""
