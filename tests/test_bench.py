@@ -143,3 +143,19 @@ def test_agent_memory_breakdown_adds_up(tmp_path):
     leftover = subprocess.run(["pgrep", "-f", f"swarm.cli run paper-cycle --set ticks=100000"],
                               capture_output=True, text=True)
     assert leftover.stdout.strip() == ""
+
+
+def test_cpu_per_tick_counts_the_command_and_its_children():
+    """bench/cpu_per_tick.py: a child burning CPU is counted, divided by --ticks."""
+    burn = ("import subprocess, sys; "
+            "subprocess.run([sys.executable, '-c', 'import time\\nt = time.process_time()\\n"
+            "while time.process_time() - t < 0.6: pass'])")
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "cpu_per_tick.py"), "--ticks", "100", "--",
+                           sys.executable, "-c", burn], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    total = [ln for ln in proc.stdout.splitlines() if ln.strip().startswith("all")]
+    ms = float(total[0].split()[-2])
+    assert 3.0 <= ms <= 20.0          # 0.6 s of CPU over 100 ticks, less up to one 0.2 s sampling gap
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "cpu_per_tick.py"), "--ticks", "0", "--", "true"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "--ticks must be positive" in bad.stderr

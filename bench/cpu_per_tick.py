@@ -1,0 +1,94 @@
+"""CPU time per tick of every process a command starts, by role (Linux).
+
+Runs the command, samples ``utime + stime`` of the command and all its
+descendants from ``/proc/<pid>/stat`` every 0.2 s (the last sample of each
+process counts; a process that lives less than 0.2 s may be missed), and
+prints the sum per role (world, agents, launcher) divided by ``--ticks``.
+On two cores a lockstep run that needs more than 2 × its tick time of CPU is
+CPU-bound, whatever the protocol.  Used in bench/README.md (fifth session)::
+
+    python bench/cpu_per_tick.py --ticks 2000 -- swarm run paper-complete --set ticks=2000 --no-recording
+    python bench/cpu_per_tick.py --ticks 2000 -- python bench/floor.py run paper-complete --ticks 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import subprocess
+import sys
+import time
+
+
+def _table() -> dict[int, tuple[int, int, str]]:
+    """pid -> (ppid, utime + stime in clock ticks, command line)."""
+    out = {}
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat") as fh:
+                rest = fh.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{name}/cmdline", "rb") as fh:
+                cmd = fh.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except (OSError, IndexError):
+            continue
+        out[int(name)] = (int(rest[1]), int(rest[11]) + int(rest[12]), cmd)
+    return out
+
+
+def role(cmd: str) -> str:
+    if " world " in f" {cmd} ":
+        return "world"
+    if "_agent-host" in cmd or " host " in f" {cmd} ":
+        return "agents (and their host)"
+    return "launcher"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ticks", type=int, required=True, help="the run's tick count (the divisor)")
+    ap.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND ...")
+    args = ap.parse_args(argv)
+    cmd = args.command[1:] if args.command[:1] == ["--"] else args.command
+    if not cmd:
+        ap.error("give the command to run after --")
+    if args.ticks <= 0:
+        ap.error(f"--ticks must be positive, got {args.ticks}")
+    hz = os.sysconf("SC_CLK_TCK")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last: dict[int, tuple[int, str]] = {}
+    try:
+        while proc.poll() is None:
+            table = _table()
+            mine, frontier = {proc.pid}, [proc.pid]
+            while frontier:
+                p = frontier.pop()
+                for c, (pp, _, _) in table.items():
+                    if pp == p and c not in mine:
+                        mine.add(c)
+                        frontier.append(c)
+            for p in mine:
+                if p in table:      # a zombie's command line reads empty: keep the first one seen
+                    last[p] = (table[p][1], last[p][1] if p in last and last[p][1] else table[p][2])
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        proc.terminate()
+    finally:
+        proc.wait()
+    by_role: collections.Counter = collections.Counter()
+    count: collections.Counter = collections.Counter()
+    for pid, (cpu, line) in last.items():
+        r = "launcher" if pid == proc.pid else role(line)
+        by_role[r] += cpu
+        count[r] += 1
+    print(f"exit {proc.returncode}; CPU per tick over {args.ticks} ticks:")
+    for r, v in by_role.most_common():
+        print(f"  {r:26s} {count[r]:4d} processes  {1e3 * v / hz / args.ticks:7.3f} ms")
+    print(f"  {'all':26s} {sum(count.values()):4d} processes  {1e3 * sum(by_role.values()) / hz / args.ticks:7.3f} ms")
+    return proc.returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())
