@@ -3,12 +3,15 @@
 Runs the command, samples ``utime + stime`` of the command and all its
 descendants from ``/proc/<pid>/stat`` every 0.2 s (the last sample of each
 process counts; a process that lives less than 0.2 s may be missed), and
-prints the sum per role (world, agents, launcher) divided by ``--ticks``.
+prints the sum per role (world, agents, launcher) divided by ``--ticks``;
+``--threads`` splits each role by thread name (Zenoh's runtime threads are
+``rx-0``, ``tx-0``, ``app-0``, …; Python's keep the process's name).
 On two cores a lockstep run that needs more than 2 × its tick time of CPU is
 CPU-bound, whatever the protocol.  Used in bench/README.md (fifth session)::
 
     python bench/cpu_per_tick.py --ticks 2000 -- swarm run paper-complete --set ticks=2000 --no-recording
     python bench/cpu_per_tick.py --ticks 2000 -- python bench/floor.py run paper-complete --ticks 2000
+    python bench/cpu_per_tick.py --threads --ticks 2000 -- swarm run paper-complete --set ticks=2000 --no-recording
 """
 
 from __future__ import annotations
@@ -38,6 +41,25 @@ def _table() -> dict[int, tuple[int, int, str]]:
     return out
 
 
+def _threads(pid: int) -> dict[str, int]:
+    """thread name -> utime + stime (clock ticks) of ``pid``'s live threads."""
+    out: collections.Counter = collections.Counter()
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return {}
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as fh:
+                stat = fh.read()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1:stat.rindex(")")]
+        rest = stat.rsplit(")", 1)[1].split()
+        out[f"{tid}:{name}"] = int(rest[11]) + int(rest[12])
+    return out
+
+
 def role(cmd: str) -> str:
     if " world " in f" {cmd} ":
         return "world"
@@ -49,6 +71,7 @@ def role(cmd: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ticks", type=int, required=True, help="the run's tick count (the divisor)")
+    ap.add_argument("--threads", action="store_true", help="split each role by thread name")
     ap.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND ...")
     args = ap.parse_args(argv)
     cmd = args.command[1:] if args.command[:1] == ["--"] else args.command
@@ -59,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     hz = os.sysconf("SC_CLK_TCK")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last: dict[int, tuple[int, str]] = {}
+    per_thread: dict[int, dict[str, int]] = {}
     try:
         while proc.poll() is None:
             table = _table()
@@ -72,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
             for p in mine:
                 if p in table:      # a zombie's command line reads empty: keep the first one seen
                     last[p] = (table[p][1], last[p][1] if p in last and last[p][1] else table[p][2])
+                    if args.threads:
+                        per_thread.setdefault(p, {}).update(_threads(p))
             time.sleep(0.2)
     except KeyboardInterrupt:
         proc.terminate()
@@ -83,9 +109,17 @@ def main(argv: list[str] | None = None) -> int:
         r = "launcher" if pid == proc.pid else role(line)
         by_role[r] += cpu
         count[r] += 1
+    names: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    for pid, threads in per_thread.items():
+        r = "launcher" if pid == proc.pid else role(last[pid][1])
+        for tid_name, cpu in threads.items():
+            names[r][tid_name.split(":", 1)[1]] += cpu
     print(f"exit {proc.returncode}; CPU per tick over {args.ticks} ticks:")
     for r, v in by_role.most_common():
         print(f"  {r:26s} {count[r]:4d} processes  {1e3 * v / hz / args.ticks:7.3f} ms")
+        for name, cpu in names[r].most_common():
+            if cpu:
+                print(f"      thread {name:19s}            {1e3 * cpu / hz / args.ticks:7.3f} ms")
     print(f"  {'all':26s} {sum(count.values()):4d} processes  {1e3 * sum(by_role.values()) / hz / args.ticks:7.3f} ms")
     return proc.returncode
 
