@@ -156,6 +156,10 @@ def test_cpu_per_tick_counts_the_command_and_its_children():
     total = [ln for ln in proc.stdout.splitlines() if ln.strip().startswith("all")]
     ms = float(total[0].split()[-2])
     assert 3.0 <= ms <= 20.0          # 0.6 s of CPU over 100 ticks, less up to one 0.2 s sampling gap
+    split = subprocess.run([sys.executable, str(ROOT / "bench" / "cpu_per_tick.py"), "--threads", "--ticks", "100",
+                            "--", sys.executable, "-c", burn], capture_output=True, text=True, timeout=60)
+    threads = [float(ln.split()[-2]) for ln in split.stdout.splitlines() if ln.strip().startswith("thread ")]
+    assert threads and sum(threads) >= 3.0      # the burning thread is listed under its role
     bad = subprocess.run([sys.executable, str(ROOT / "bench" / "cpu_per_tick.py"), "--ticks", "0", "--", "true"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "--ticks must be positive" in bad.stderr
