@@ -485,3 +485,22 @@ def test_zenoh_runtime_env_cuts_threads(router, children) -> None:
     log.info("client threads after setup: default runtime %d, ZENOH_RUNTIME %d",
              n_default, n_compact)
     assert n_compact < n_default
+
+
+@pytest.mark.skipif(not Path("/proc/thread-self/comm").exists(), reason="needs Linux /proc")
+def test_dispatcher_threads_carry_their_own_os_names(router) -> None:
+    # A thread inherits its creator's OS name; dispatchers are started from a
+    # Zenoh callback and would otherwise show as Zenoh's runtime threads in
+    # /proc/<pid>/task (and in bench/cpu_per_tick.py --threads).
+    ep, r = router
+    seen = Inbox()
+    c = ZenohTransport(RUN, connect=[ep])
+    try:
+        c.subscribe("names/*", lambda k, p: seen(("sub", Path("/proc/thread-self/comm").read_text().strip())))
+        c.queryable("names-q", lambda k, p: (seen(("query", Path("/proc/thread-self/comm").read_text().strip())),
+                                             b"ok")[1])
+        assert wait_until(lambda: (r.put("names/1", b"x"), seen.has(("sub", "swarm-sub")))[1], 5)
+        assert r.get("names-q", timeout_s=2) == [b"ok"]
+        assert seen.has(("query", "swarm-query"))
+    finally:
+        c.close()

@@ -145,6 +145,19 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     return f"tcp/{host}:{port}"
 
 
+def _name_os_thread(name: str) -> None:
+    """Give the calling thread ``name`` (15 bytes at most) in the OS, where a
+    new thread otherwise inherits its creator's: a dispatcher started from a
+    Zenoh callback would show as Zenoh's ``app-0`` in ``/proc/<pid>/task``,
+    ``top -H`` and ``bench/cpu_per_tick.py --threads``.  Linux only; a no-op
+    elsewhere or on failure."""
+    try:
+        with open("/proc/thread-self/comm", "w") as fh:
+            fh.write(name[:15])
+    except OSError:
+        pass
+
+
 def _zenoh() -> ModuleType:
     """Import and return the zenoh module (lazily, on first use)."""
     import zenoh  # noqa: PLC0415 - deliberately lazy
@@ -261,10 +274,12 @@ class _Dispatcher:
     first use and is a daemon, so it never keeps a process alive.
 
     :param name: thread name.
+    :param os_name: the thread's name in the OS (15 bytes; default ``name``).
     """
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, os_name: str | None = None) -> None:
         self._name = name
+        self._os_name = os_name or name
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -289,6 +304,7 @@ class _Dispatcher:
 
     def _run(self) -> None:
         """Thread body: run jobs until stopped."""
+        _name_os_thread(self._os_name)
         while True:
             job = self._queue.get()
             if job is _STOP or self._stopped:
@@ -366,8 +382,8 @@ class ZenohTransport:
         self._handles: dict[int, _Handle] = {}
         self._publishers: dict[str, Any] = {}
         self._closed = False
-        self._sub_dispatch = _Dispatcher(f"swarm-sub-{run}")
-        self._query_dispatch = _Dispatcher(f"swarm-query-{run}")
+        self._sub_dispatch = _Dispatcher(f"swarm-sub-{run}", os_name="swarm-sub")
+        self._query_dispatch = _Dispatcher(f"swarm-query-{run}", os_name="swarm-query")
         entries = build_config_entries(mode, self.connect, self.listen, user, password,
                                        extra_config, open_timeout_s)
         self._z = _zenoh()
