@@ -163,3 +163,22 @@ def test_cpu_per_tick_counts_the_command_and_its_children():
     bad = subprocess.run([sys.executable, str(ROOT / "bench" / "cpu_per_tick.py"), "--ticks", "0", "--", "true"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "--ticks must be positive" in bad.stderr
+
+
+@pytest.mark.multiprocess
+def test_agent_cpu_profile_tables_are_inclusive():
+    """bench/agent_cpu_profile.py: every agent reports; an outer function costs at least its inner ones."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import agent_cpu_profile as prof
+    finally:
+        sys.path.pop(0)
+    assert prof.parse("noise\nPROFILE 3 Agent.phase1 12.5 1.00\nPROFILE 3 Agent._sense 7.0 1.00\n") == {
+        3: {"Agent.phase1": (12.5, 1.0), "Agent._sense": (7.0, 1.0)}}
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "agent_cpu_profile.py"), "paper-cycle",
+                           "--ticks", "60", "--agent", "2"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    rows = {ln.split()[0]: float(ln.split()[1]) for ln in proc.stdout.splitlines()[1:]}
+    for outer, inner in (("Agent.phase1", "Agent._sense"), ("Agent._sense", "ZenohTransport.get"),
+                         ("Agent.phase2", "Agent._command"), ("Agent._command", "AgentController.update")):
+        assert rows[outer] >= rows[inner] > 0, (outer, inner, rows)
