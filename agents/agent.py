@@ -24,10 +24,9 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
 
 from swarm import messages as msg
-from swarm.plant import si_to_unicycle
+from swarm.plant import si_to_unicycle_one
 from swarm.step import AgentController, ControlParams
 
 log = logging.getLogger("swarm.agent")
@@ -355,7 +354,7 @@ class Agent:
         """(v, ω) for SI input u by the diffeomorphism (as the reference maps its batch); zeros for SI robots."""
         if not self.sc.unicycle:
             return [0.0, 0.0]
-        return si_to_unicycle(np.array([u]), np.array([self._theta]), self.sc.robot.l_m)[0].tolist()
+        return si_to_unicycle_one(u, self._theta, self.sc.robot.l_m)
 
     def _send_held(self, k: int) -> None:
         """Command of a tick without a sense: the held input, no events."""

@@ -40,6 +40,21 @@ def si_to_unicycle(u: np.ndarray, theta: np.ndarray, l_m: float) -> np.ndarray:
     return out
 
 
+def si_to_unicycle_one(u: list, theta: float, l_m: float) -> list:
+    """:func:`si_to_unicycle` for one robot, on floats: ``[v, ω]``, bit for bit
+    the batch's row (the agent's shape of the step; docs/architecture.md).
+
+    ``cos`` and ``sin`` stay numpy's, on a one-element array: numpy's need not
+    be libm's (``math.cos``), and the world applies the agent's (v, ω) where
+    the reference applies its batch's.  The rest is the batch's arithmetic in
+    its order: IEEE products and sums, the same on floats as elementwise."""
+    th = np.array([theta])
+    c = float(np.cos(th)[0])
+    s = float(np.sin(th)[0])
+    ux, uy = u[0], u[1]
+    return [c * ux + s * uy, (1.0 / l_m) * (-s * ux + c * uy)]
+
+
 def clip_wheels(cmd: np.ndarray, prm: UnicycleParams) -> tuple[np.ndarray, np.ndarray]:
     """Clip each wheel's speed to its limit; returns (clipped (N, 2), saturated (N,))."""
     r, L = prm.wheel_radius_m, prm.base_length_m

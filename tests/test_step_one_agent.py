@@ -314,3 +314,24 @@ def test_batch_controllers_are_their_agents():
         x = x + 0.05 * ob.u
         fired_later += k >= 1 and int(tb.triggered.sum())
     assert 0 < fired_later < 39 * n          # events after tick 0, and not at every tick
+
+
+def test_unicycle_map_of_one_robot_is_the_batch_row_bit_for_bit():
+    """The agent maps its u to (v, ω) on floats; the world applies that where the
+    reference applies its batch's row, so the two must agree in every bit."""
+    from swarm.plant import si_to_unicycle, si_to_unicycle_one
+    rng = np.random.default_rng(7)
+    n = 4000
+    theta = np.concatenate([rng.uniform(-math.pi, math.pi, n - 12), rng.uniform(-1e4, 1e4, 4),
+                            [0.0, -0.0, math.pi, -math.pi, math.pi / 2, -math.pi / 2, 1e-300, 3.0e15]])
+    u = rng.normal(0.0, 0.3, (n, 2))
+    u[:8] = [[0.0, -0.0], [-0.0, 0.0], [1e-300, -1e-300], [1e300, 1.0], [0.1, 0.1], [-0.1, 0.2], [5.0, -5.0],
+             [0.0, 0.0]]
+    for l_m in (0.03, 0.05, 0.1):
+        batch = si_to_unicycle(u, theta, l_m)
+        # In batches of several sizes too: a SIMD loop's tail must not differ from its body.
+        rows = [si_to_unicycle_one(u[i].tolist(), float(theta[i]), l_m) for i in range(n)]
+        assert _bits(rows) == _bits(batch)
+        for size in (1, 2, 3, 5, 6, 7, 8, 9, 17):
+            part = si_to_unicycle(u[:size], theta[:size], l_m)
+            assert _bits(part) == _bits(rows[:size])
