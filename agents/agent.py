@@ -24,7 +24,6 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-
 from swarm import messages as msg
 from swarm.plant import si_to_unicycle_one
 from swarm.step import AgentController, ControlParams

@@ -35,6 +35,8 @@ import sys
 import tempfile
 import time
 
+from floor import children_of  # bench/floor.py (this script's directory is on sys.path)
+
 PAGE = 4096
 _PFN = (1 << 55) - 1
 
@@ -103,24 +105,10 @@ def analyse(pid: int, host: int, words: bool = False) -> dict[str, collections.C
     return out
 
 
-def _children(ppid: int) -> list[int]:
-    kids = []
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as fh:
-                    fields = fh.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == ppid and fields[0] != "Z":
-                kids.append(int(name))
-    return sorted(kids)
-
-
 def _find_host(launcher: int, timeout_s: float = 30.0) -> int:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        for pid in _children(launcher):
+        for pid in children_of(launcher):
             try:
                 with open(f"/proc/{pid}/cmdline", "rb") as fh:
                     if b"_agent-host" in fh.read():
@@ -155,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         host = _find_host(proc.pid)
         time.sleep(args.at)
-        agents = _children(host)
+        agents = children_of(host)
         if not agents or proc.poll() is not None:
             print("agent_memory: the run ended before --at; give more --ticks", file=sys.stderr)
             return 1

@@ -23,21 +23,19 @@ import subprocess
 import sys
 import time
 
+from floor import proc_stats  # bench/floor.py (this script's directory is on sys.path)
+
 
 def _table() -> dict[int, tuple[int, int, str]]:
     """pid -> (ppid, utime + stime in clock ticks, command line)."""
     out = {}
-    for name in os.listdir("/proc"):
-        if not name.isdigit():
-            continue
+    for pid, rest in proc_stats().items():
         try:
-            with open(f"/proc/{name}/stat") as fh:
-                rest = fh.read().rsplit(")", 1)[1].split()
-            with open(f"/proc/{name}/cmdline", "rb") as fh:
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
                 cmd = fh.read().replace(b"\0", b" ").decode(errors="replace").strip()
-        except (OSError, IndexError):
+        except OSError:
             continue
-        out[int(name)] = (int(rest[1]), int(rest[11]) + int(rest[12]), cmd)
+        out[pid] = (int(rest[1]), int(rest[11]) + int(rest[12]), cmd)
     return out
 
 

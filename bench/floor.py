@@ -374,20 +374,24 @@ def pss_kb(pid: int) -> int | None:
     return None
 
 
-def children_of(ppid: int) -> list[int]:
-    """PIDs whose parent is ``ppid`` (scan of /proc; zombies excluded)."""
-    out = []
+def proc_stats() -> dict[int, list[str]]:
+    """Every process's ``/proc/<pid>/stat`` fields after the command name
+    (``[state, ppid, …]``: field 3 of proc(5) is index 0, utime index 11, stime 12)."""
+    out = {}
     for name in os.listdir("/proc"):
         if not name.isdigit():
             continue
         try:
             with open(f"/proc/{name}/stat") as fh:
-                rest = fh.read().rsplit(")", 1)[1].split()
+                out[int(name)] = fh.read().rsplit(")", 1)[1].split()
         except (OSError, IndexError):
             continue
-        if rest[0] != "Z" and int(rest[1]) == ppid:
-            out.append(int(name))
     return out
+
+
+def children_of(ppid: int) -> list[int]:
+    """PIDs whose parent is ``ppid`` (scan of /proc; zombies excluded)."""
+    return [pid for pid, rest in proc_stats().items() if rest[0] != "Z" and int(rest[1]) == ppid]
 
 
 def pss_period_s(n: int) -> float:

@@ -119,11 +119,8 @@ class AgentController:
         """Evaluate the trigger at the current tick (a fresh controller triggers)."""
         prm = self.params
         test = law.event_distr_one(self.p, self.r, self.dd2, self.mem_self, self.mem_nbr, prm.sigma, self.delta2)
-        if not self.started:
-            return test._replace(triggered=True)
-        if prm.trigger == "periodic":
-            return test._replace(triggered=self.k % prm.period_ticks == 0)
-        return test                          # the distributed trigger decides
+        forced = forced_trigger(self.started, prm, self.k)
+        return test if forced is None else test._replace(triggered=forced)
 
     # -- phase 2 ---------------------------------------------------------
 
@@ -172,6 +169,18 @@ class AgentController:
     @property
     def qp_stats(self) -> cbf.QpStats:
         return self.qp.stats
+
+
+def forced_trigger(started: bool, params: ControlParams, k: int) -> bool | None:
+    """The trigger's decision where the distributed test does not make it, for
+    both shapes of the step: a fresh controller (tick 0, or restarted with no
+    memory) triggers; a periodic one triggers at every ``period_ticks``-th
+    tick; ``None``: the distributed trigger decides."""
+    if not started:
+        return True
+    if params.trigger == "periodic":
+        return k % params.period_ticks == 0
+    return None
 
 
 @dataclass(frozen=True)
@@ -259,12 +268,10 @@ class Controllers:
         prm = self.params
         test = law.event_distr(self.p, self.r, self._m, self.dd2, self.mem_self, self.mem_nbr, prm.sigma,
                                delta2=self.delta2)
-        if not self.started:
-            fired = np.ones(len(self.ids), dtype=bool)
-        elif prm.trigger == "periodic":
-            fired = np.full(len(self.ids), self.k % prm.period_ticks == 0)
-        else:
+        forced = forced_trigger(self.started, prm, self.k)
+        if forced is None:
             return test                          # the distributed trigger decides
+        fired = np.full(len(self.ids), forced)
         return law.TriggerTest(triggered=fired, lhs=test.lhs, threshold=test.threshold,
                                e_norm=test.e_norm, beta=test.beta, z_norm=test.z_norm)
 
