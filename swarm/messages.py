@@ -64,7 +64,20 @@ def encode(kind: str, **fields: Any) -> bytes:
     missing = [f for f in schema if f not in fields]
     if missing:
         raise ValueError(f"{kind} message lacks fields {missing}")
-    return msgpack.packb({"v": VERSION, "type": kind, **fields}, use_bin_type=True)
+    return _packer().pack({"v": VERSION, "type": kind, **fields})
+
+
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's msgpack packer (``packb`` builds a new one per call, ≈ 0.8 µs; a
+    packer is not thread-safe, and encode is called from transport threads too)."""
+    try:
+        return _local.packer
+    except AttributeError:
+        _local.packer = msgpack.Packer(use_bin_type=True)
+        return _local.packer
 
 
 _MISSING = object()
@@ -139,24 +152,32 @@ def sender_of(key: str, prefix: str) -> int | None:
 
 def float_rows(rows: Any, width: int) -> "list[list[float]] | None":
     """A list of lists of ``width`` finite numbers as lists of floats, else ``None``
-    (bools are not numbers)."""
-    if type(rows) is not list or not all(
-            type(row) is list and len(row) == width and all(type(v) in _NUM for v in row) for row in rows):
+    (bools are not numbers).  A row that holds only floats (what msgpack decodes a
+    float to) is returned as it is: the decoded message is not used elsewhere."""
+    if type(rows) is not list:
         return None
-    out = [[float(v) for v in row] for row in rows]
-    return out if all(_isfinite(v) for row in out for v in row) else None
+    out = []
+    for row in rows:
+        if type(row) is not list or len(row) != width:
+            return None
+        ints = False
+        for v in row:
+            if type(v) is not float:
+                if type(v) is not int:
+                    return None
+                ints = True
+        if ints:
+            row = [float(v) for v in row]
+        for v in row:
+            if v - v != 0.0:             # inf or NaN (inf − inf and NaN − NaN are NaN)
+                return None
+        out.append(row)
+    return out
 
 
 def floats(values: Any, length: int | None = None) -> list[float] | None:
-    """A list of finite floats (optionally of ``length``), else ``None``."""
-    if not isinstance(values, list) or (length is not None and len(values) != length):
+    """A list of finite floats (optionally of ``length``), else ``None`` (bools are not numbers)."""
+    if type(values) is not list or (length is not None and len(values) != length):
         return None
-    out = []
-    for v in values:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            return None
-        f = float(v)
-        if f != f or f in (float("inf"), float("-inf")):
-            return None
-        out.append(f)
-    return out
+    rows = float_rows([values], len(values))
+    return None if rows is None else list(rows[0])

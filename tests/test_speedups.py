@@ -198,3 +198,50 @@ def test_sense_parsing_fast_path_validates_and_keeps_last_seen_rows():
     # integers in a reply are numbers: converted to floats
     _, _, ri = ag._parse_sense(dict(m, r=[[1, 0, 2]] + rows[1:]))
     assert ri[0] == [1.0, 0.0, 2.0] and all(type(v) is float for v in ri[0])
+
+
+def _float_rows_plain(rows, width):
+    """The validation float_rows replaced (nested all(), then convert, then check finite)."""
+    import math
+    if type(rows) is not list or not all(
+            type(row) is list and len(row) == width and all(type(v) in (int, float) for v in row) for row in rows):
+        return None
+    out = [[float(v) for v in row] for row in rows]
+    return out if all(math.isfinite(v) for row in out for v in row) else None
+
+
+_cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-2 ** 63, 2 ** 64 - 1),
+                  st.booleans(), st.none(), st.text(max_size=2), st.just([1.0]))
+
+
+@settings(max_examples=400, deadline=None)
+@given(rows=st.one_of(st.lists(st.lists(_cell, max_size=4), max_size=4),
+                      st.lists(st.lists(st.floats(-5, 5), min_size=3, max_size=3), max_size=6),
+                      st.none(), st.text(max_size=3), st.lists(_cell, max_size=3)),
+       width=st.integers(0, 4))
+def test_float_rows_accepts_and_rejects_exactly_what_the_plain_check_does(rows, width):
+    want = _float_rows_plain(rows, width)
+    got = msg.float_rows(rows, width)
+    assert got == want
+    if got is not None:
+        assert all(type(v) is float for row in got for v in row)
+        if rows:
+            assert msg.floats(rows[0], width) == want[0]
+
+
+def test_encode_from_many_threads_gives_packb_bytes():
+    """encode keeps one msgpack packer per thread: concurrent encodes never mix up."""
+    import msgpack
+    out: dict[int, list[bytes]] = {}
+
+    def work(t):
+        out[t] = [msg.encode("event", i=t, seq=s, k=s + t) for s in range(2000)]
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    for t, payloads in out.items():
+        assert payloads == [msgpack.packb({"v": msg.VERSION, "type": "event", "i": t, "seq": s, "k": s + t},
+                                          use_bin_type=True) for s in range(2000)]
