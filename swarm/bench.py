@@ -7,7 +7,9 @@ For each N (default 6, 50, 200) it measures
 2. the bare-Zenoh floor (``bench/floor.py``): world and agent processes that
    send exactly the messages of one lockstep round, wait where the emulator
    waits and compute nothing, over the same transport and process layout; and
-   the ratio emulator / floor;
+   the ratio emulator / floor (with ``--repeat R``: R pairs of runs back to
+   back, in alternating order, and the median of the pairs' ratios — see
+   :func:`paired_ratios`; the ratio of the two best rates is reported beside it);
 3. steps/s of the single-process reference simulator on the same scenario;
 4. the time until all agents are alive (the world's ``startup_s``);
 5. the PSS (``/proc/<pid>/smaps_rollup``) of the agent processes, sampled
@@ -222,10 +224,31 @@ def _best(runs: list[dict], key: str) -> dict:
     return best
 
 
+def paired_ratios(emus: list[dict], floors: list[dict]) -> dict:
+    """The ratio emulator / floor: the median of the ratios of the pairs run back to back.
+
+    On a shared two-core VM the machine's speed drifts by ±25 % over seconds
+    (every hop of a tick slows down alike; ``bench/tick_trace.py``), so the
+    best emulator run and the best floor run of R, taken separately, often come
+    from different moments and their ratio is as much luck as measure; the two
+    runs of a pair see nearly the same machine.  ``ratio_pairs`` lists every
+    pair's ratio (None where a run has no rate); ``ratio`` is their median
+    (None if no pair has both rates)."""
+    pairs = [e["ticks_per_s"] / f["ticks_per_s"] if e.get("ticks_per_s") and f.get("ticks_per_s") else None
+             for e, f in zip(emus, floors)]
+    ok = sorted(x for x in pairs if x is not None)
+    med = None
+    if ok:
+        mid = len(ok) // 2
+        med = ok[mid] if len(ok) % 2 else 0.5 * (ok[mid - 1] + ok[mid])
+    return {"ratio": med, "ratio_pairs": pairs}
+
+
 def measure_size(n: int, ticks: int, *, every: int | None, compact_floor: bool, repeat: int = 1,
                  log=print) -> dict:
-    """All figures at size ``n``; with ``repeat`` > 1 the emulator and the floor alternate and the
-    best run of each is kept (every run's rate is listed under ``repeats``).
+    """All figures at size ``n``; with ``repeat`` > 1, ``repeat`` pairs of emulator and floor runs
+    back to back (alternating which goes first): the best rate of each is kept (every run's rate
+    is listed under ``repeats``) and the ratio is the median of the pairs' (:func:`paired_ratios`).
 
     The floor's agents put their events at the very ticks at which the
     reference simulator's agents trigger (the lockstep emulator reproduces it
@@ -247,18 +270,27 @@ def measure_size(n: int, ticks: int, *, every: int | None, compact_floor: bool, 
         if every is not None:
             fires = None
         fkw = {"fires": fires, "every": every or 5}
-        log(f"{tag} emulator (lockstep, {ticks} ticks) …")
-        emus.append(measure_emulator(scenario, sets, ticks, n))
-        if emus[-1].get("exit_code") == 130:
-            r.update(reference=_best(refs, "steps_per_s"), emulator=_best(emus, "ticks_per_s"), floor={})
-            raise _Interrupted(r)
-        _arm_sigterm()
-        log(f"{tag} bare-Zenoh floor ({ticks} ticks, runtime {_runtime()}) …")
-        try:
-            floors.append(floor.run_floor(scenario, tsets, ticks=ticks, runtime=None, **fkw))
-        except KeyboardInterrupt:
-            r.update(reference=_best(refs, "steps_per_s"), emulator=_best(emus, "ticks_per_s"), floor={})
-            raise _Interrupted(r) from None
+
+        def run_emulator():
+            log(f"{tag} emulator (lockstep, {ticks} ticks) …")
+            emus.append(measure_emulator(scenario, sets, ticks, n))
+            if emus[-1].get("exit_code") == 130:
+                r.update(reference=_best(refs, "steps_per_s"), emulator=_best(emus, "ticks_per_s"), floor={})
+                raise _Interrupted(r)
+
+        def run_floor():
+            _arm_sigterm()
+            log(f"{tag} bare-Zenoh floor ({ticks} ticks, runtime {_runtime()}) …")
+            try:
+                floors.append(floor.run_floor(scenario, tsets, ticks=ticks, runtime=None, **fkw))
+            except KeyboardInterrupt:
+                r.update(reference=_best(refs, "steps_per_s"), emulator=_best(emus, "ticks_per_s"), floor={})
+                raise _Interrupted(r) from None
+
+        # Each repeat is a pair run back to back, in alternating order (E F, F E, E F, …):
+        # the machine's speed drifts over seconds, and a drift then favours neither side.
+        for step in ((run_emulator, run_floor) if rep % 2 == 0 else (run_floor, run_emulator)):
+            step()
         for key, runs in variants.items():
             log(f"{tag} bare-Zenoh floor, runtime {FLOOR_VARIANTS[key]} …")
             runs.append(floor.run_floor(scenario, tsets, ticks=ticks, runtime=FLOOR_VARIANTS[key], **fkw))
@@ -276,7 +308,8 @@ def measure_size(n: int, ticks: int, *, every: int | None, compact_floor: bool, 
         r[key]["left_alive"] = sorted({p for f in runs for p in f.get("left_alive", [])})
         r[key]["stalled_runs"] = sum(1 for f in runs if f.get("stalled") or not f.get("complete"))
     e, f = r["emulator"].get("ticks_per_s"), r["floor"].get("ticks_per_s")
-    r["ratio"] = e / f if e and f else None
+    r.update(paired_ratios(emus, floors))
+    r["ratio_of_best"] = e / f if e and f else None
     r["loadavg_after"] = os.getloadavg()
     return r
 
@@ -309,6 +342,8 @@ def figures(results: dict[str, dict]) -> list[dict]:
             add("ratio_emulator_floor", n, ratio, "", f">= {RATIO_TARGET}", ratio is not None and ratio >= RATIO_TARGET)
         else:
             add("ratio_emulator_floor", n, ratio, "")
+        if r.get("repeat", 1) > 1:
+            add("ratio_of_best_rates", n, r.get("ratio_of_best"), "")
         add("reference_steps_per_s", n, ref.get("steps_per_s"), "steps/s")
         st = e.get("startup_s_max", e.get("startup_s"))        # worst of the repeats
         if n in STARTUP_TARGET_SIZES:
@@ -460,7 +495,8 @@ def register(subparsers) -> None:
                    help="the floor's agents put an event every EVERY-th tick (default: when the reference "
                         "simulator's agents trigger, i.e. the emulator's own event count)")
     p.add_argument("--repeat", type=int, default=1,
-                   help="run emulator and floor R times, alternating, and keep the best of each (default 1)")
+                   help="run R pairs of emulator and floor back to back (alternating which goes first); the "
+                        "ratio is the median of the pairs' ratios, the rates the best of each (default 1)")
     p.add_argument("--compact-floor", action="store_true",
                    help="also measure the floor with the compact ZENOH_RUNTIME of DESIGN.md (everywhere, and "
                         "for the agents only)")

@@ -117,6 +117,42 @@ def test_figures_table_marks_targets():
     assert "ratio_emulator_floor" in text and "NO" in text and "yes" in text
 
 
+def test_ratio_is_the_median_of_back_to_back_pairs():
+    from swarm import bench
+    emus = [{"ticks_per_s": 80.0}, {"ticks_per_s": 120.0}, {"ticks_per_s": 90.0}]
+    floors = [{"ticks_per_s": 100.0}, {"ticks_per_s": 200.0}, {"ticks_per_s": 100.0}]
+    out = bench.paired_ratios(emus, floors)
+    assert out["ratio_pairs"] == [0.8, 0.6, 0.9] and out["ratio"] == 0.8
+    # the best of each (120 / 200 = 0.6) would take its two figures from different pairs
+    out = bench.paired_ratios(emus[:2], floors[:2])
+    assert out["ratio"] == pytest.approx(0.7)                      # even count: the mean of the middle two
+    out = bench.paired_ratios([{"ticks_per_s": None}, {"ticks_per_s": 50.0}], [{"ticks_per_s": 100.0}, {}])
+    assert out == {"ratio": None, "ratio_pairs": [None, None]}     # a run without a rate makes no pair
+
+
+def test_repeats_alternate_which_run_goes_first(monkeypatch):
+    """Pairs run E F, F E, E F: a drift of the machine's speed favours neither side."""
+    from swarm import bench
+    order = []
+
+    class Floor:
+        @staticmethod
+        def run_floor(*a, **k):
+            order.append("F")
+            return {"ticks_per_s": 100.0, "left_alive": []}
+
+    monkeypatch.setattr(bench, "load_floor", lambda: Floor)
+    monkeypatch.setattr(bench, "measure_reference", lambda *a: {"steps_per_s": 1000.0, "_fires": None})
+    monkeypatch.setattr(bench, "measure_emulator",
+                        lambda *a: order.append("E") or {"ticks_per_s": 70.0 + len(order), "left_alive": []})
+    r = bench.measure_size(6, 10, every=None, compact_floor=False, repeat=3, log=lambda s: None)
+    assert order == ["E", "F", "F", "E", "E", "F"]
+    assert r["ratio_pairs"] == pytest.approx([0.71, 0.74, 0.75]) and r["ratio"] == pytest.approx(0.74)
+    assert r["ratio_of_best"] == pytest.approx(0.75)
+    rows = {x["figure"]: x for x in bench.figures({"6": r})}
+    assert rows["ratio_emulator_floor"]["value"] == r["ratio"] and "ratio_of_best_rates" in rows
+
+
 @pytest.mark.multiprocess
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0 or not Path("/proc/kpagecount").exists(),
                     reason="page frame numbers need root and /proc/kpagecount")
@@ -182,3 +218,50 @@ def test_agent_cpu_profile_tables_are_inclusive():
     for outer, inner in (("Agent.phase1", "Agent._sense"), ("Agent._sense", "ZenohTransport.get"),
                          ("Agent.phase2", "Agent._command"), ("Agent._command", "AgentController.update")):
         assert rows[outer] >= rows[inner] > 0, (outer, inner, rows)
+
+
+def _tick_trace():
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import tick_trace
+    finally:
+        sys.path.pop(0)
+    return tick_trace
+
+
+def test_tick_trace_lines_up_the_hops_of_each_tick(tmp_path):
+    """bench/tick_trace.py's analysis on hand-made stamps: every hop is the difference it names."""
+    tt = _tick_trace()
+    world, agent, launcher = [], [], []
+    for k in range(3):
+        t = 10.0 * k                      # clock 1 at t, the next at t + 10 (ms → s below)
+        world += [(t, "put", "clock"), (t + 3.0, "cb1", "ready"), (t + 3.5, "put", "clock"),
+                  (t + 7.0, "cb1", "cmd")]
+        agent += [(t + 1.0, "get0", "sense"), (t + 2.0, "get1", "sense"), (t + 2.5, "put", "ready"),
+                  (t + 5.0, "put", "cmd")]
+    world.append((30.0, "put", "clock"))  # the end clock
+    launcher.append((1.0, "cb1", "state"))
+    for name, rows in (("1-1", world), ("2-1", agent), ("3-1", launcher)):
+        (tmp_path / f"{name}.json").write_text(json.dumps([(t / 1e3, w, kind) for t, w, kind in rows]))
+    hops = tt.analyse(str(tmp_path))
+    want = {"wake1": 1.0, "sense": 1.0, "compute1": 0.5, "ready_in": 0.5, "gap1": 0.5, "wake2": 1.5,
+            "cmd_in": 2.0, "world": 3.0, "tick": 10.0}
+    for hop, ms in want.items():
+        assert hops[hop] and all(abs(v - ms) < 1e-9 for v in hops[hop]), (hop, hops[hop])
+    assert len(hops["tick"]) == 2                        # three ticks, the last one without a next clock 1
+
+
+@pytest.mark.multiprocess
+def test_tick_trace_stamps_a_real_run(tmp_path):
+    """bench/tick_trace.py on a real lockstep run: every hop measured, each shorter than a tick."""
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "tick_trace.py"), "--", sys.executable, "-m",
+                           "swarm.cli", "run", "paper-cycle", "--set", "ticks=60", "--no-recording",
+                           "--out", str(tmp_path / "run")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    rows = {ln.split()[0]: [float(x) for x in ln.split()[1:3]] for ln in proc.stdout.splitlines()[2:]}
+    assert set(rows) == set(_tick_trace().HOPS)
+    for hop, (p50, p90) in rows.items():
+        assert 0 < p50 <= p90, (hop, p50, p90)
+        if hop != "tick":
+            assert p50 < rows["tick"][0], hop
