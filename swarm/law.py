@@ -225,6 +225,13 @@ def event_distr_one(p: Floats, r: Sequence[Floats], dd2: Floats, mem_self: Float
     """
     if delta2 is None:
         delta2 = [sq_norm_one(row) for row in r]
+    if r and len(p) in (2, 3):
+        return _event_distr_unrolled(p, r, dd2, mem_self, mem_nbr, sigma, delta2)
+    return _event_distr_plain(p, r, dd2, mem_self, mem_nbr, sigma, delta2)
+
+
+def _event_distr_plain(p, r, dd2, mem_self, mem_nbr, sigma, delta2) -> AgentTrigger:
+    """:func:`event_distr_one` step by step (any D; the reference for the unrolled shape)."""
     e_i = [a - b for a, b in zip(mem_self, p)]
     e_norm = math.sqrt(sq_norm_one(e_i))
     if not r:
@@ -237,6 +244,60 @@ def event_distr_one(p: Floats, r: Sequence[Floats], dd2: Floats, mem_self: Float
     thr = trigger_threshold_one(beta_i, delta)
     lhs = _lhs(p, r, mem_nbr, e_i)
     fires = any(a >= b for a, b in zip(lhs, thr))
+    return AgentTrigger(fires, _max(lhs), _min(thr), e_norm, beta_i, z_norm)
+
+
+def _event_distr_unrolled(p, r, dd2, mem_self, mem_nbr, sigma, delta2) -> AgentTrigger:
+    """:func:`_event_distr_plain` for D = 2 and 3 (m ≥ 1) in two passes over the slots:
+    the very operations, in the same order, without the per-step lists and calls
+    (an agent runs it every tick; tests/test_speedups.py holds it to the plain
+    shape bit for bit)."""
+    sqrt = math.sqrt
+    three = len(p) == 3
+    if three:
+        px, py, pz = p
+        ex, ey, ez = mem_self[0] - px, mem_self[1] - py, mem_self[2] - pz    # e_i
+        e_norm = sqrt(ex * ex + ey * ey + ez * ez)
+    else:
+        px, py = p
+        ex, ey = mem_self[0] - px, mem_self[1] - py
+        e_norm = sqrt(ex * ex + ey * ey)
+    delta = []
+    zx = zy = zz = s3 = sb = 0.0
+    for s_, (row, d2, t2) in enumerate(zip(r, delta2, dd2)):
+        d = sqrt(d2)                         # δ_ij
+        dij = d2 - t2                        # D_ij
+        if s_ == 0:                          # z_i, Σ δ³ (as δ²·δ), Σ δ|D| start at slot 0
+            zx, zy = dij * -row[0], dij * -row[1]
+            if three:
+                zz = dij * -row[2]
+            s3 = d2 * d
+            sb = d * abs(dij)
+        else:
+            zx, zy = zx + dij * -row[0], zy + dij * -row[1]
+            if three:
+                zz = zz + dij * -row[2]
+            s3 = s3 + d2 * d
+            sb = sb + d * abs(dij)
+        delta.append(d)
+    z_norm = sqrt(zx * zx + zy * zy + zz * zz) if three else sqrt(zx * zx + zy * zy)
+    beta_i = beta_one(z_norm, s3, b_of_sums(sb, s3), sigma)
+    f = threshold_factor(beta_i)
+    thr, lhs = [], []
+    fires = False
+    for mn, row, d in zip(mem_nbr, r, delta):    # ‖e_j − e_i‖ (as _lhs) against (√(β+1) − 1) δ_ij
+        x = (mn[0] - (px + row[0])) - ex
+        y = (mn[1] - (py + row[1])) - ey
+        if three:
+            z = (mn[2] - (pz + row[2])) - ez
+            a = sqrt(x * x + y * y + z * z)
+        else:
+            a = sqrt(x * x + y * y)
+        b = f * d
+        if a >= b:
+            fires = True
+        lhs.append(a)
+        thr.append(b)
     return AgentTrigger(fires, _max(lhs), _min(thr), e_norm, beta_i, z_norm)
 
 

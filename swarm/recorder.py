@@ -77,7 +77,8 @@ class Recorder:
 
     def control(self, k: int, rows, *, triggered, cbf_event, qp_active, u_bar, u,
                 e_norm, threshold, trigger_lhs, cmd=None) -> None:
-        """Record the controllers' decisions of tick k for agents ``rows``."""
+        """Record the controllers' decisions of tick k for agents ``rows`` (or, with ``k`` a
+        sequence as long as ``rows``, of the (tick, agent) pairs ``zip(k, rows)``)."""
         a = self.a
         a["triggered"][k, rows] = triggered
         a["cbf_event"][k, rows] = cbf_event

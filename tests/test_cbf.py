@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -119,6 +119,7 @@ def _feasible_set_nonempty(rows, bounds, u_max):
 
 @settings(max_examples=200, deadline=None)
 @given(case=st.one_of(qp_case(1), qp_case(2)))
+@example(case=(np.array([1.0, 1.0]), np.array([[1.0, 0.0], [-1.0, 1e-5]]), np.zeros(2), 1000.0))
 def test_qp_matches_brute_force_with_box(case):
     """One or two CBF rows and the box: the QP is the Euclidean projection of ū."""
     u_bar, rows, bounds, u_max = case
@@ -134,7 +135,11 @@ def test_qp_matches_brute_force_with_box(case):
     # OSQP may stall on a cone vertex (e.g. ū = (1, 1), rows [[-2, 1/16], [1, 0]], b = 0,
     # u_max = 1000); the exact fallback must then give the projection all the same.
     assert qp.stats.infeasible == 0, qp.last_status
-    np.testing.assert_allclose(u, expected, atol=1e-8)
+    # The objective ‖u − ū‖ is well conditioned even where the minimiser is not: in a sliver
+    # cone between nearly opposite rows (the example above: OSQP's u is 8e-8 off along the
+    # sliver) u is optimal to 1e-9 in distance and the projection to 1e-6.
+    assert np.linalg.norm(u - u_bar) <= np.linalg.norm(expected - u_bar) + 1e-9
+    np.testing.assert_allclose(u, expected, atol=1e-6)
     assert_feasible(u, rows, bounds, u_max)
 
 

@@ -3,6 +3,7 @@ the plain computation it replaces (same bits), and the waits still wake."""
 
 from __future__ import annotations
 
+import math
 import threading
 import warnings
 
@@ -245,3 +246,71 @@ def test_encode_from_many_threads_gives_packb_bytes():
     for t, payloads in out.items():
         assert payloads == [msgpack.packb({"v": msg.VERSION, "type": "event", "i": t, "seq": s, "k": s + t},
                                           use_bin_type=True) for s in range(2000)]
+
+
+def test_world_records_a_backlog_as_tick_by_tick(tmp_path):
+    """The world's batched recording of the controls equals recording them tick by tick,
+    including ticks where some agents sent nothing."""
+    from world.world import World
+    sc = _load("paper-complete", ["ticks=40"])
+    rng = np.random.default_rng(3)
+
+    class _T:
+        run = "t"
+
+        def put(self, key, payload):
+            pass
+
+    def cmds_of(k):
+        out = {}
+        for i in range(sc.n):
+            if (i + k) % 7 == 0:
+                continue                                 # agent i sent no cmd at tick k
+            out[i] = {"tau1": bool(rng.random() < 0.3), "tau2": bool(rng.random() < 0.1),
+                      "qp": bool(rng.random() < 0.2), "u_bar": rng.normal(size=2).tolist(),
+                      "u": rng.normal(size=2).tolist(), "e": float(rng.random()),
+                      "thr": float(rng.choice([-1.0, rng.random()])), "lhs": float(rng.random())}
+        return out
+
+    ticks = [(k, cmds_of(k)) for k in range(35)] + [(35, {})]
+    one, batch = World(sc, _T(), tmp_path / "a"), World(sc, _T(), tmp_path / "b")
+    for k, cmds in ticks:
+        one._record_control(k, cmds)
+    batch._backlog = list(ticks)
+    batch._record_backlog()
+    assert batch._backlog == []
+    for name in ("triggered", "cbf_event", "qp_active", "u_bar", "u", "e_norm", "threshold", "trigger_lhs",
+                 "alive"):
+        assert np.array_equal(one.rec.a[name], batch.rec.a[name]), name
+    assert not batch.rec.a["alive"][35].any() and batch.rec.a["alive"][:35].any()
+
+
+def _bits(x):
+    import struct
+    return struct.pack("<d", x) if isinstance(x, float) else x
+
+
+_special = st.sampled_from([0.0, -0.0, 1e-300, 1e300, math.inf, -math.inf, math.nan])
+
+
+@settings(max_examples=400, deadline=None)
+@given(dim=st.sampled_from([2, 3]), m=st.integers(1, 9), seed=st.integers(0, 2 ** 32 - 1),
+       specials=st.lists(st.tuples(st.integers(0, 4), st.integers(0, 40), _special), max_size=3),
+       sigma=st.floats(0.01, 0.99))
+def test_unrolled_trigger_is_the_plain_one_bit_for_bit(dim, m, seed, specials, sigma):
+    """law._event_distr_unrolled (what an agent runs for D = 2, 3) against the plain step-by-step
+    shape, bit for bit, including zeros, infinities and NaNs anywhere in its inputs."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-2, 2, dim).tolist()
+    r = rng.uniform(-2, 2, (m, dim)).tolist()
+    dd2 = rng.uniform(0.05, 3.0, m).tolist()
+    mem_self = (np.array(p) + 0.1 * rng.normal(size=dim)).tolist()
+    mem_nbr = (np.array(p) + np.array(r) + 0.1 * rng.normal(size=(m, dim))).tolist()
+    flat = [p, mem_self] + r + mem_nbr + [dd2]
+    for which, pos, value in specials:           # poke a special value into some input
+        seq = flat[min(which, len(flat) - 1) if which < 2 else 2 + pos % (len(flat) - 2)]
+        seq[pos % len(seq)] = value
+    delta2 = [law.sq_norm_one(row) for row in r]
+    a = law._event_distr_unrolled(p, r, dd2, mem_self, mem_nbr, sigma, delta2)
+    b = law._event_distr_plain(p, r, dd2, mem_self, mem_nbr, sigma, delta2)
+    assert [_bits(x) for x in a] == [_bits(x) for x in b]
