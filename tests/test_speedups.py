@@ -314,3 +314,31 @@ def test_unrolled_trigger_is_the_plain_one_bit_for_bit(dim, m, seed, specials, s
     a = law._event_distr_unrolled(p, r, dd2, mem_self, mem_nbr, sigma, delta2)
     b = law._event_distr_plain(p, r, dd2, mem_self, mem_nbr, sigma, delta2)
     assert [_bits(x) for x in a] == [_bits(x) for x in b]
+
+
+@pytest.mark.parametrize("name", ["paper-complete", "paper-sphere-200"])
+def test_world_takes_well_shaped_cmds_and_counts_the_others(tmp_path, name):
+    """A cmd's (v, ω) (unicycles), u and ū must be finite numbers of the right length: else it
+    is dropped and counted as ``shape``, and the tick waits on."""
+    from world.world import World
+    sc = _load(name)
+
+    class _T:
+        run = "t"
+
+        def put(self, key, payload):
+            pass
+
+    w = World(sc, _T(), tmp_path)
+    d = sc.dim
+    good = dict(i=1, k=0, u=[0.1] * d, cmd=[0.2, 0.3] if sc.unicycle else [0.0, 0.0], tau1=False, tau2=False,
+                qp=False, u_bar=[0.1] * d, e=0.0, thr=-1.0, lhs=0.0, period_s=0.0, qps=0, qpf=0, qpi=0)
+    bad = [dict(good, u=[0.1] * (d + 1)), dict(good, u_bar=[True] + [0.1] * (d - 1)),
+           dict(good, u=[math.nan] + [0.1] * (d - 1))]
+    if sc.unicycle:
+        bad += [dict(good, cmd=[0.2]), dict(good, cmd=[0.2, math.inf])]
+    for m in bad:
+        w._on_cmd("cmd/1", msg.encode("cmd", **m))
+    assert w.dec.rejected["shape"] == len(bad) and 1 not in w._cmds
+    w._on_cmd("cmd/1", msg.encode("cmd", **dict(good, u=[1] * d)))          # integers are numbers
+    assert 1 in w._cmds and w.dec.rejected["shape"] == len(bad)

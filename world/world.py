@@ -138,11 +138,13 @@ class World:
         m = self.dec.decode("cmd", payload, key, sender=i)
         if m is None or not 0 <= i < self.sc.n:
             return
-        dim = 2 if self.sc.unicycle else self.sc.dim
-        vec = msg.floats(m["cmd"] if self.sc.unicycle else m["u"], dim)
-        if vec is None or msg.floats(m["u"], self.sc.dim) is None or msg.floats(m["u_bar"], self.sc.dim) is None:
+        # (v, ω) for unicycles (which live in the plane), u for single integrators; u and ū
+        rows = msg.float_rows([m["cmd"], m["u"], m["u_bar"]] if self.sc.unicycle else [m["u"], m["u_bar"]],
+                              self.sc.dim)
+        if rows is None:
             self.dec._reject(key, "shape")
             return
+        vec = rows[0]
         qps, qpf, qpi = m.get("qps"), m.get("qpf"), m.get("qpi", 0)
         with self._lock:
             if isinstance(qps, int) and isinstance(qpf, int) and isinstance(qpi, int):
