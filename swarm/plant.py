@@ -110,22 +110,23 @@ def pairwise_min_distance(p: np.ndarray) -> float:
 
 
 def boundary_violations(pose: np.ndarray, arena: tuple[tuple[float, float], ...] | None) -> np.ndarray:
-    """Robots whose centre lies outside the arena box ((xmin, xmax), (ymin, ymax)…)."""
-    n = len(pose)
+    """Robots whose centre lies outside the arena box ((xmin, xmax), (ymin, ymax)…):
+    ``pose`` (N, D…) → (N,) bool, or a stack of ticks (T, N, D…) → (T, N)."""
     if arena is None:
-        return np.zeros(n, dtype=bool)
-    out = np.zeros(n, dtype=bool)
+        return np.zeros(pose.shape[:-1], dtype=bool)
+    out = np.zeros(pose.shape[:-1], dtype=bool)
     for d, (lo, hi) in enumerate(arena):
-        out |= (pose[:, d] < lo) | (pose[:, d] > hi)
+        out |= (pose[..., d] < lo) | (pose[..., d] > hi)
     return out
 
 
 def collision_violations(centres: np.ndarray, footprint_radius_m: float) -> np.ndarray:
-    """Robots whose footprint (disc/ball) touches another robot's."""
-    n = len(centres)
+    """Robots whose footprint (disc/ball) touches another robot's: ``centres`` (N, D) →
+    (N,) bool, or a stack of ticks (T, N, D) → (T, N)."""
+    n = centres.shape[-2]
     if n < 2 or footprint_radius_m <= 0:
-        return np.zeros(n, dtype=bool)
-    diff = centres[None, :, :] - centres[:, None, :]
+        return np.zeros(centres.shape[:-1], dtype=bool)
+    diff = centres[..., None, :, :] - centres[..., :, None, :]
     d2 = (diff * diff).sum(axis=-1)
-    np.fill_diagonal(d2, np.inf)
-    return (d2 < (2.0 * footprint_radius_m) ** 2).any(axis=1)
+    d2.reshape(-1, n * n)[:, :: n + 1] = np.inf    # the diagonal(s): not a collision with itself
+    return (d2 < (2.0 * footprint_radius_m) ** 2).any(axis=-1)

@@ -72,20 +72,38 @@ def test_event_distr_without_mask_equals_all_true_mask():
         assert np.array_equal(getattr(a, f), getattr(b, f)), f
 
 
-def test_deferred_tally_counts_the_same():
-    sc = _load("paper-cycle")
+@pytest.mark.parametrize("name,sets", [("paper-cycle", []), ("paper-complete", ["plant=single_integrator"])])
+def test_deferred_tally_counts_the_same(name, sets):
+    """Violations counted a batch of steps at a time (as the world does) equal counting each step
+    at once: boundary, collisions (robots start bunched up) and saturation all occur here."""
+    sc = _load(name, sets)
     rng = np.random.default_rng(1)
     now, later = Physics(sc), Physics(sc)
-    for _ in range(60):
-        cmd = rng.normal(size=(sc.n, 2)) * 0.3
+    for ph in (now, later):
+        ph.pose = ph.pose.copy()
+        ph.pose[:, :2] *= 0.01                 # bunched up (footprints touch) at the arena's edge
+        ph.pose[:, 0] += 1.58
+    width = 2 if sc.unicycle else sc.dim
+    batches = 0
+    for k in range(90):
+        cmd = rng.normal(size=(sc.n, width)) * (0.3 if k < 45 else 3.0)   # then far out, saturating
         moving = rng.random(sc.n) < 0.9
         a = now.step(cmd, moving)
         b = later.step(cmd, moving, tally=False)
         assert np.array_equal(a, b)
+        before = len(later._untallied)
+        later.tally(due_only=True)
+        batches += before > 0 and not later._untallied
+    assert batches >= (90 // later.tally_batch) - 1 and len(later._untallied) < later.tally_batch
     later.tally()
     later.tally()                      # a second call counts nothing twice
-    assert now.violations.to_dict() == later.violations.to_dict()
+    want = now.violations.to_dict()
+    assert want == later.violations.to_dict()
     assert np.array_equal(now.pose, later.pose)
+    assert (want["totals"]["collision"] > 0) == (sc.robot.footprint_radius_m > 0)
+    assert (want["totals"]["boundary"] > 0) == (sc.arena is not None)
+    assert (want["totals"]["actuator"] > 0) == sc.unicycle
+    assert any(want["totals"].values())
 
 
 def test_recorder_computes_deferred_metrics_as_immediate_ones():

@@ -347,7 +347,7 @@ class World:
         """While the agents work (off the critical path of the round): record the
         previous tick's controls, publish and log it, record tick k's state."""
         self._flush(pending)
-        self.phys.tally()
+        self.phys.tally(due_only=True)
         self._record_state(k)
 
     def _flush(self, pending: tuple[int, dict] | None, post: bool = True) -> None:
