@@ -24,8 +24,11 @@ class UnicycleParams:
 
 def controlled_point(pose: np.ndarray, l_m: float) -> np.ndarray:
     """p_i = (x + l cos θ, y + l sin θ) for unicycle poses ``(N, 3)``."""
-    return np.stack([pose[:, 0] + l_m * np.cos(pose[:, 2]),
-                     pose[:, 1] + l_m * np.sin(pose[:, 2])], axis=1)
+    th = pose[:, 2]
+    out = np.empty((len(pose), 2))
+    out[:, 0] = pose[:, 0] + l_m * np.cos(th)
+    out[:, 1] = pose[:, 1] + l_m * np.sin(th)
+    return out
 
 
 def si_to_unicycle(u: np.ndarray, theta: np.ndarray, l_m: float) -> np.ndarray:
@@ -58,15 +61,19 @@ def si_to_unicycle_one(u: list, theta: float, l_m: float) -> list:
 def clip_wheels(cmd: np.ndarray, prm: UnicycleParams) -> tuple[np.ndarray, np.ndarray]:
     """Clip each wheel's speed to its limit; returns (clipped (N, 2), saturated (N,))."""
     r, L = prm.wheel_radius_m, prm.base_length_m
-    left = (1.0 / (2.0 * r)) * (2.0 * cmd[:, 0] - L * cmd[:, 1])
-    right = (1.0 / (2.0 * r)) * (2.0 * cmd[:, 0] + L * cmd[:, 1])
+    v2, lw = 2.0 * cmd[:, 0], L * cmd[:, 1]
+    k = 1.0 / (2.0 * r)
+    left = k * (v2 - lw)
+    right = k * (v2 + lw)
     wmax = prm.max_wheel_speed_rad_s
     sat = (np.abs(left) > wmax) | (np.abs(right) > wmax)
-    left = np.clip(left, -wmax, wmax)
-    right = np.clip(right, -wmax, wmax)
-    v = (r / 2.0) * (left + right)
-    w = (r / L) * (right - left)
-    return np.stack([v, w], axis=1), sat
+    # np.clip's values, by its two elementwise halves (NaN stays NaN), at a fraction of its cost
+    left = np.minimum(np.maximum(left, -wmax), wmax)
+    right = np.minimum(np.maximum(right, -wmax), wmax)
+    out = np.empty((len(cmd), 2))
+    out[:, 0] = (r / 2.0) * (left + right)
+    out[:, 1] = (r / L) * (right - left)
+    return out, sat
 
 
 def unicycle_step(pose: np.ndarray, cmd: np.ndarray, dt: float) -> np.ndarray:
