@@ -26,7 +26,6 @@ stats       agent i → world at the end of the run: fault counters, loop
 from __future__ import annotations
 
 import logging
-import math
 import threading
 from collections import Counter
 from typing import Any
@@ -43,7 +42,6 @@ _NUM = frozenset({int, float})
 _LIST = frozenset({list})
 _BOOL = frozenset({bool})
 _DICT = frozenset({dict})
-_isfinite = math.isfinite
 
 SCHEMAS: dict[str, dict[str, frozenset]] = {
     "clock": {"k": _INT, "t": _NUM, "phase": _INT, "seqs": _LIST, "end": _BOOL},
