@@ -8,6 +8,7 @@ Robotarium's ``rps`` (``create_si_to_uni_dynamics``, ``_uni_to_diff``,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,9 +34,15 @@ def controlled_point(pose: np.ndarray, l_m: float) -> np.ndarray:
 
 def si_to_unicycle(u: np.ndarray, theta: np.ndarray, l_m: float) -> np.ndarray:
     """Map single-integrator velocities ``u`` (N, 2) of the controlled points to
-    unicycle commands (v, ω) (N, 2) by the near-identity diffeomorphism."""
-    c = np.cos(theta)
-    s = np.sin(theta)
+    unicycle commands (v, ω) (N, 2) by the near-identity diffeomorphism.
+
+    cos θ and sin θ are libm's (``math``), one robot at a time, exactly as
+    :func:`si_to_unicycle_one` takes them: numpy's own vectorised ones need
+    not be libm's (its ``arctan2`` is not, on this machine), and an agent maps
+    its one row where the reference maps the batch."""
+    th = np.asarray(theta, dtype=float).tolist()
+    c = np.array([math.cos(t) for t in th])
+    s = np.array([math.sin(t) for t in th])
     ux, uy = u[:, 0], u[:, 1]
     out = np.empty((len(u), 2))
     out[:, 0] = c * ux + s * uy
@@ -45,15 +52,13 @@ def si_to_unicycle(u: np.ndarray, theta: np.ndarray, l_m: float) -> np.ndarray:
 
 def si_to_unicycle_one(u: list, theta: float, l_m: float) -> list:
     """:func:`si_to_unicycle` for one robot, on floats: ``[v, ω]``, bit for bit
-    the batch's row (the agent's shape of the step; docs/architecture.md).
-
-    ``cos`` and ``sin`` stay numpy's, on a one-element array: numpy's need not
-    be libm's (``math.cos``), and the world applies the agent's (v, ω) where
-    the reference applies its batch's.  The rest is the batch's arithmetic in
-    its order: IEEE products and sums, the same on floats as elementwise."""
-    th = np.array([theta])
-    c = float(np.cos(th)[0])
-    s = float(np.sin(th)[0])
+    the batch's row (the agent's shape of the step; docs/architecture.md):
+    libm's cos and sin, then the batch's arithmetic in its order (IEEE products
+    and sums, the same on floats as elementwise).  No numpy: in a running
+    emulator, on two busy cores, the four numpy calls this took cost an agent
+    15–20 µs a tick (bench/tick_trace.py-style stamps), against 1 µs unloaded."""
+    c = math.cos(theta)
+    s = math.sin(theta)
     ux, uy = u[0], u[1]
     return [c * ux + s * uy, (1.0 / l_m) * (-s * ux + c * uy)]
 
