@@ -82,7 +82,7 @@ class Physics:
         after clipping.
         """
         sc = self.sc
-        if moving is not None:
+        if moving is not None and not moving.all():
             u_or_cmd = np.where(moving[:, None], u_or_cmd, 0.0)
         centres = self.pose[:, :2] if sc.unicycle else self.pose    # (the pose is replaced, never changed)
         if sc.unicycle:

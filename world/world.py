@@ -236,12 +236,18 @@ class World:
             if not self._awaited:
                 self._lock.notify_all()
 
-    def _wait(self, box: dict, expect: np.ndarray, timeout_s: float) -> np.ndarray:
-        """Wait until ``box`` holds an entry for every expected agent that is still alive."""
+    def _wait(self, box: dict, expect, timeout_s: float) -> list[bool]:
+        """Wait until ``box`` holds an entry for every expected agent that is still alive.
+
+        ``expect``: N flags (list or bool array); returns who is in ``box``, N flags.
+        (Python, not numpy: a handful of small numpy calls a tick, on the world's
+        busy thread, cost more than these loops; docs/architecture.md.)"""
         deadline = time.monotonic() + timeout_s
+        exp = expect.tolist() if isinstance(expect, np.ndarray) else expect
         with self._lock:
             self._waiting = box
-            self._awaited = {int(i) for i in np.flatnonzero(expect & self.alive) if int(i) not in box}
+            alive = self.alive.tolist()
+            self._awaited = {i for i, (e, a) in enumerate(zip(exp, alive)) if e and a and i not in box}
             try:
                 while self._awaited:
                     left = deadline - time.monotonic()
@@ -251,8 +257,9 @@ class World:
                         log.warning("tick %d: agents %s timed out", self.k, late[:10])
                         break
                     self._lock.wait(left)
-                have = np.zeros(self.sc.n, dtype=bool)
-                have[list(box)] = True
+                have = [False] * self.sc.n
+                for i in box:
+                    have[i] = True
                 return have
             finally:
                 self._waiting = None
@@ -283,15 +290,15 @@ class World:
     def _commands(self, k: int, cmds: dict[int, dict]) -> tuple[np.ndarray, np.ndarray]:
         """The commands the plant applies at tick k (after cmd faults) and which robots move."""
         n, sc = self.sc.n, self.sc
-        dim = 2 if sc.unicycle else sc.dim
-        vec = np.zeros((n, dim))
-        moving = np.zeros(n, dtype=bool)
+        zero = [0.0] * (2 if sc.unicycle else sc.dim)
+        rows, moving = [zero] * n, [False] * n
+        field = "cmd" if sc.unicycle else "u"
         applied = self.cmd_faults.apply(k, cmds) if self.cmd_faults is not None else cmds
         for i, m in applied.items():
             if i in cmds or self.alive[i]:
-                vec[i] = m["cmd"] if sc.unicycle else m["u"]
+                rows[i] = m[field]
                 moving[i] = True
-        return vec, moving
+        return np.array(rows, dtype=float), np.array(moving, dtype=bool)
 
     def _record_control(self, k: int, cmds: dict[int, dict]) -> None:
         """Record the controllers' telemetry of tick k from their cmd messages."""
