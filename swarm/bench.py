@@ -430,6 +430,22 @@ def bench(sizes: list[int], *, ticks: int | None = None, quick: bool = False, ev
     return doc
 
 
+def footer_warnings(doc: dict) -> list[str]:
+    """What the printed table cannot say: a machine already busy when the benchmark began
+    (the load average at the end counts the benchmark's own processes, so it is not a sign),
+    and a ratio from a single pair per size."""
+    out = []
+    m = doc["machine"]
+    cpus = m.get("cpus") or 1
+    if m["loadavg_start"][0] > cpus:
+        out.append(f"the machine was busy before the benchmark began (load average {m['loadavg_start'][0]:.1f} "
+                   f"for {cpus} CPUs): rates are pessimistic")
+    if doc.get("repeat", 1) == 1 and not doc.get("quick"):
+        out.append("one emulator/floor pair per size: on a shared machine a single pair's ratio moves by "
+                   "±25 %; --repeat 5 reports the median of five pairs")
+    return out
+
+
 def cmd_bench(args) -> int:
     if args.quick:
         sizes = [6]
@@ -462,9 +478,8 @@ def cmd_bench(args) -> int:
     print(f"\n{m['cpus']} CPUs, Python {m.get('python', '?')}, zenoh {m['eclipse_zenoh']}, "
           f"runtime {m['zenoh_runtime']}, load average "
           f"{m['loadavg_start'][0]:.1f} → {m['loadavg_end'][0]:.1f}; {doc['wall_s']:.0f} s; written to {out}")
-    if m["loadavg_start"][0] > (m["cpus"] or 1) or m["loadavg_end"][0] > (m["cpus"] or 1):
-        print("warning: the machine was busy (load average above the CPU count): rates are pessimistic",
-              file=sys.stderr)
+    for w in footer_warnings(doc):
+        print(f"warning: {w}", file=sys.stderr)
     if doc.get("interrupted"):
         return 130
     if doc["left_alive"]:

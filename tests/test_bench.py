@@ -265,3 +265,16 @@ def test_tick_trace_stamps_a_real_run(tmp_path):
         assert 0 < p50 <= p90, (hop, p50, p90)
         if hop != "tick":
             assert p50 < rows["tick"][0], hop
+
+
+def test_footer_warns_of_a_busy_start_and_of_a_single_pair():
+    from swarm import bench
+    doc = {"machine": {"cpus": 2, "loadavg_start": (0.5, 0.4, 0.3), "loadavg_end": (150.0, 40.0, 9.0)},
+           "repeat": 5, "quick": False}
+    assert bench.footer_warnings(doc) == []          # its own 200 agents' load at the end is no sign
+    doc["machine"]["loadavg_start"] = (3.1, 2.0, 1.0)
+    doc["repeat"] = 1
+    w = bench.footer_warnings(doc)
+    assert len(w) == 2 and "busy before" in w[0] and "3.1" in w[0] and "--repeat 5" in w[1]
+    doc.update(quick=True, machine=dict(doc["machine"], loadavg_start=(0.1, 0.1, 0.1)))
+    assert bench.footer_warnings(doc) == []          # --quick is a smoke run, not a measurement
