@@ -125,9 +125,13 @@ def analyse(trace_dir: str) -> dict[str, list[float]]:
     files = sorted(glob.glob(os.path.join(trace_dir, "*.json")))
     if not files:
         raise SystemExit(f"tick_trace: no stamps in {trace_dir} (did the command open a ZenohTransport?)")
+    stamps = {}
+    for f in files:
+        with open(f) as fh:
+            stamps[f] = json.load(fh)
     # The world is the session with the most clock puts (the launcher's own session puts none).
-    wfile = max(files, key=lambda f: len(_events(json.load(open(f)), "put", "clock")))
-    wrows = json.load(open(wfile))
+    wfile = max(files, key=lambda f: len(_events(stamps[f], "put", "clock")))
+    wrows = stamps[wfile]
     agents = [f for f in files if f != wfile]
     clocks = _events(wrows, "put", "clock")
     # Clock puts alternate phase 1, phase 2 (the final one, the end, is unpaired).
@@ -151,7 +155,7 @@ def analyse(trace_dir: str) -> dict[str, list[float]]:
             out["world"].append(c1[k + 1] - m.max())
         out["tick"].append(c1[k + 1] - c1[k])
     for f in agents:
-        rows = json.load(open(f))
+        rows = stamps[f]
         g0, g1 = _events(rows, "get0", "sense"), _events(rows, "get1", "sense")
         ready, cmd = _events(rows, "put", "ready"), _events(rows, "put", "cmd")
         if not len(g0):

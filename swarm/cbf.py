@@ -126,10 +126,7 @@ def feasible_one(u: Sequence[float], r: Sequence[Sequence[float]], delta_min: fl
         u0, u1 = u
     elif dim == 3:
         u0, u1, u2 = u
-    dm2 = delta_min * delta_min
-    for row, d2 in zip(r, delta2):
-        h = d2 - dm2                     # b = γ h³, as constraint_bounds_one
-        b = gamma * (h * h * h)
+    for row, b in zip(r, constraint_bounds_one(delta2, delta_min, gamma)):
         if dim == 2:                     # the same operations, unrolled for D = 2 and 3
             lhs = row[0] * u0 + row[1] * u1
         elif dim == 3:

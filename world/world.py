@@ -302,19 +302,7 @@ class World:
 
     def _record_control(self, k: int, cmds: dict[int, dict]) -> None:
         """Record the controllers' telemetry of tick k from their cmd messages."""
-        n = self.sc.n
-        if cmds:
-            rows = list(cmds)
-            ms = [cmds[i] for i in rows]
-            thr = np.array([m["thr"] for m in ms], dtype=float)
-            self.rec.control(
-                k, rows, triggered=[m["tau1"] for m in ms], cbf_event=[m["tau2"] for m in ms],
-                qp_active=[m["qp"] for m in ms], u_bar=np.array([m["u_bar"] for m in ms]),
-                u=np.array([m["u"] for m in ms]), e_norm=[m["e"] for m in ms],
-                threshold=np.where(thr < 0, np.inf, thr), trigger_lhs=[m["lhs"] for m in ms])
-        reported = np.zeros(n, dtype=bool)
-        reported[list(cmds)] = True
-        self.rec.a["alive"][k] = reported
+        self._record_controls([(k, cmds)])
 
     def _record_cmds(self, k: int, cmds: dict[int, dict]) -> tuple[np.ndarray, np.ndarray]:
         self._record_control(k, cmds)
@@ -370,20 +358,23 @@ class World:
                 self._post(pending[0])
 
     def _record_backlog(self) -> None:
-        """Record the backlog's controls in one go: :meth:`_record_control`'s values for
-        every (tick, agent) of it, assigned by fancy indexing (one numpy call per field
-        for the whole backlog instead of one per field and tick: 21 → 7.5 µs a tick at N = 6)."""
         backlog, self._backlog = self._backlog, []
-        if not backlog:
+        self._record_controls(backlog)
+
+    def _record_controls(self, entries: list[tuple[int, dict[int, dict]]]) -> None:
+        """Record the controllers' telemetry of the (tick, cmds) ``entries`` from their cmd
+        messages, every (tick, agent) by fancy indexing: one numpy call per field for a whole
+        backlog instead of one per field and tick (21 → 7.5 µs a tick at N = 6)."""
+        if not entries:
             return
         ks, rows, ms = [], [], []
-        for k, cmds in backlog:
+        for k, cmds in entries:
             for i, m in cmds.items():
                 ks.append(k)
                 rows.append(i)
                 ms.append(m)
         a = self.rec.a
-        a["alive"][[k for k, _ in backlog]] = False
+        a["alive"][[k for k, _ in entries]] = False
         if ms:
             thr = np.array([m["thr"] for m in ms], dtype=float)
             self.rec.control(
