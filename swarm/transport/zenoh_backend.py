@@ -20,6 +20,7 @@ from __future__ import annotations
 import atexit
 import json
 import logging
+import math
 import os
 import queue
 import socket
@@ -420,7 +421,8 @@ class ZenohTransport:
         self._guard = CallbackGuard(f"zenoh:{run}")
         self._lock = threading.RLock()
         self._handles: dict[int, _Handle] = {}
-        self._publishers: dict[str, Any] = {}
+        self._publishers: dict[str, Any] = {}                 # run-relative key -> Publisher
+        self._queriers: dict[tuple[str, float], Any] = {}     # (key, timeout) -> Querier
         self._encodings = encodings
         self._encoding_of: dict[str, tuple[Any, Any]] = {}   # key -> (put/query, reply) Encoding
         self._closed = False
@@ -519,7 +521,7 @@ class ZenohTransport:
     def has_subscribers(self, key: str) -> bool:
         """Whether a subscriber (here or remote) matches ``key`` now, as far
         as this session knows (Zenoh publisher matching status)."""
-        pub = self._publisher(self._full(key), key)
+        pub = self._publisher(key)
         return pub is not None and bool(pub.matching_status.matching)
 
     def wait_for_subscribers(self, key: str, timeout_s: float = 5.0,
@@ -596,23 +598,52 @@ class ZenohTransport:
             self._encoding_of[key] = enc
         return enc
 
-    def _publisher(self, full_key: str, key: str) -> Any:
-        """Return the cached publisher of ``full_key`` (declared on first
-        use, with ``key``'s encoding); None once closed."""
-        pub = self._publishers.get(full_key)
+    def _publisher(self, key: str) -> Any:
+        """Return the cached publisher of run-relative ``key`` (validated and
+        declared on first use, with its encoding); None once closed."""
+        pub = self._publishers.get(key)
         if pub is not None:
             return pub
+        full = self._full(key)
         z = self._z
         with self._lock:
             if self._closed:
                 return None
-            pub = self._publishers.get(full_key)
+            pub = self._publishers.get(key)
             if pub is None:
                 pub = self._session.declare_publisher(
-                    full_key, encoding=self._encoding(key)[0],
+                    full, encoding=self._encoding(key)[0],
                     congestion_control=z.CongestionControl.BLOCK, express=self._express)
-                self._publishers[full_key] = pub
+                self._publishers[key] = pub
         return pub
+
+    #: queriers kept per transport (one per key and timeout in use; the oldest goes first)
+    QUERIERS_MAX = 8
+
+    def _querier(self, key: str, timeout_s: float) -> Any:
+        """The cached querier of run-relative ``key`` with a ``timeout_s`` rounded up to
+        10 ms (declared on first use); None once closed.  A querier resolves its key and
+        routes once, where ``Session.get`` does it per call."""
+        timeout = math.ceil(timeout_s * 100.0) / 100.0
+        q = self._queriers.get((key, timeout))
+        if q is not None:
+            return q
+        full = self._full(key)
+        z = self._z
+        with self._lock:
+            if self._closed:
+                return None
+            q = self._queriers.get((key, timeout))
+            if q is None:
+                if len(self._queriers) >= self.QUERIERS_MAX:
+                    # (dropped, not undeclared: a get on another thread may still use it)
+                    self._queriers.pop(next(iter(self._queriers)))
+                q = self._session.declare_querier(
+                    full, target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
+                    congestion_control=z.CongestionControl.BLOCK, express=self._express,
+                    timeout=timeout)
+                self._queriers[(key, timeout)] = q
+        return q
 
     # ---- Transport --------------------------------------------------------
 
@@ -623,12 +654,11 @@ class ZenohTransport:
         :raises ValueError: if ``key`` is not a valid key expression.
         :raises TypeError: if ``payload`` is not bytes-like.
         """
-        full = self._full(key)
         data = payload if isinstance(payload, bytes) else bytes(payload)
         if self._closed:
             logger.debug("%r: put on %r after close dropped", self, key)
             return
-        pub = self._publisher(full, key)
+        pub = self._publisher(key)
         if pub is None:
             return
         try:
@@ -738,19 +768,18 @@ class ZenohTransport:
         queryables, no consolidation), as soon as every queryable has
         answered, or after ``timeout_s`` with what arrived; ``[]`` once closed.
 
-        :param timeout_s: deadline for the replies, s.
+        :param timeout_s: deadline for the replies, s, rounded up to 10 ms (one
+            querier per key and timeout).
         """
-        full = self._full(key)
         data = payload if isinstance(payload, bytes) else bytes(payload)
         if self._closed:
             return []
-        z = self._z
         try:
-            replies = self._session.get(
-                full, payload=data if data else None, encoding=self._encoding(key)[0] if data else None,
-                target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
-                congestion_control=z.CongestionControl.BLOCK, express=self._express,
-                timeout=timeout_s)
+            querier = self._querier(key, timeout_s)
+            if querier is None:
+                return []
+            replies = querier.get(payload=data if data else None,
+                                  encoding=self._encoding(key)[0] if data else None)
             out = []
             for reply in replies:
                 sample = reply.ok
@@ -867,6 +896,12 @@ class ZenohTransport:
             except Exception as exc:  # noqa: BLE001
                 logger.debug("undeclare publisher: %r", exc)
         self._publishers.clear()
+        for querier in list(self._queriers.values()):
+            try:
+                querier.undeclare()
+            except Exception as exc:  # noqa: BLE001
+                logger.debug("undeclare querier: %r", exc)
+        self._queriers.clear()
         share = max(self._close_timeout_s / 4, 0.05)
         self._sub_dispatch.stop(share)
         self._query_dispatch.stop(share)
