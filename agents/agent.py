@@ -107,7 +107,7 @@ class MessageCounts:
 
     def received(self, inbox, n: int = 1) -> None:
         self.recv += n
-        self.handoffs += getattr(inbox, "hops", 1) * n
+        self.handoffs += (1 if inbox is None else inbox.hops) * n
 
     def begin(self) -> None:
         """Count from now (the first clock): the tick loop's share only."""
@@ -193,6 +193,7 @@ class Agent:
         self._cond = threading.Condition()
         self._inbox: dict[int, dict[int, int]] = {j: {} for j in self.nbrs}   # j -> seq -> tick
         self._slot = {j: a for a, j in enumerate(self.nbrs)}
+        self._event_keys = {keys.event(j): j for j in self.nbrs}   # (the keys it subscribes to)
         # Seqs received from j (-> the tick of the first copy) above _floor[j], the newest
         # seq the controller has applied from j: anything at or below it can change
         # nothing (the controller keeps the newest memory), so it holds only events in
@@ -238,7 +239,9 @@ class Agent:
             self._ticks_heard += 1
 
     def _on_event(self, key: str, payload: bytes) -> None:
-        j = self.codec.index(key, "event")
+        j = self._event_keys.get(key)
+        if j is None:
+            j = self.codec.index(key, "event")
         if j is None:
             self.dec.reject(key, "key")
             return

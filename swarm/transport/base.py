@@ -37,6 +37,8 @@ class Inbox(Protocol):
     """The samples of a pull subscription, oldest first, ``(key, payload)`` with a
     run-relative key; bounded (a full inbox makes delivery wait for room)."""
 
+    hops: int   #: thread hand-offs a sample makes on its way to the puller
+
     def recv(self, timeout_s: float | None = None) -> "tuple[str, bytes] | None":
         """The next sample, waiting at most ``timeout_s`` (None: until one comes);
         None on timeout, or once the inbox (or its transport) is closed."""

@@ -24,6 +24,9 @@ log = logging.getLogger(__name__)
 class QueueInbox:
     """Up to ``capacity`` ``(key, payload)`` samples, oldest first (thread-safe)."""
 
+    #: thread hand-offs of a sample on its way to the puller (the fault layer's inbox: 2)
+    hops = 1
+
     def __init__(self, capacity: int, *, clock: Clock = WALL, block_s: float = 5.0, on_close=None):
         if type(capacity) is not int or capacity < 1:
             raise ValueError(f"capacity = {capacity!r}: expected an int >= 1")
