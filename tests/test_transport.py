@@ -501,6 +501,28 @@ def test_callback_guard_counts_base_exceptions() -> None:
     assert g.errors == 1
 
 
+def test_a_stop_signal_during_a_callback_is_no_callback_failure(caplog) -> None:
+    """A stop signal that lands while a callback runs on the main thread (a local delivery
+    inside the process's own put) is left to the process's stop check: not logged as a
+    failure with its traceback, not counted."""
+    import signal
+
+    from swarm.errors import Stop, StopSignals
+    g = CallbackGuard("t")
+    stop = StopSignals()
+
+    def stopped() -> None:
+        stop._handler(signal.SIGTERM, None)          # (the signal's handler, as it runs)
+        raise Stop(signal.SIGTERM)
+
+    with caplog.at_level(logging.DEBUG, logger="swarm.transport.memory"):
+        assert g.call("subscriber", "clock", stopped) is None
+    assert g.errors == 0
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+    with pytest.raises(Stop):
+        stop.check()                                 # the stop is still there for the process
+
+
 def test_thread_safety_smoke(bus: MemoryBus) -> None:
     import threading
     a, b = bus.transport("r"), bus.transport("r")

@@ -36,6 +36,7 @@ import threading
 from collections import deque
 from typing import Any, Callable
 
+from swarm.errors import Stop
 from swarm.transport.base import (
     LivelinessCallback,
     QueryHandler,
@@ -211,8 +212,16 @@ class CallbackGuard:
         """Log one failure (fully the first time per key), then count it.
 
         Counting last means that once :attr:`errors` reaches n, the n-th
-        failure has been logged too.
+        failure has been logged too.  A :class:`~swarm.errors.Stop` is no
+        failure: a stop signal landed while a callback ran on the main thread
+        (a local delivery inside its own ``put``), where it cannot propagate
+        through Zenoh; the signal is noted, and the process's next stop check
+        raises it.
         """
+        if isinstance(exc, Stop):
+            logger.debug("transport %s: a stop signal came during a %s callback for key %r; "
+                         "left to the process's stop check", self.name, kind, key)
+            return
         with self._lock:
             first = (kind, key) not in self._logged
             self._logged.add((kind, key))
