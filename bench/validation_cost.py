@@ -6,7 +6,7 @@ per tick, clock phase 1, agent 0's event (a trigger every third tick), its
 ready, clock phase 2, its cmd.  For each kind it times, per message:
 ``decode`` (the codec's shape and range checks), ``check`` (the plausibility
 functions the callback calls: :mod:`swarm.protocol.integrity`, the world's
-``_plausible``/``_announce``/clock echo, with their lock) and ``callback`` (the
+``_plausible``/``_announce``, with their lock) and ``callback`` (the
 whole receiving callback, decode included).  Each figure is the median over
 ``--ticks`` messages, best of ``--repeat`` passes, the timer's own cost
 subtracted::
@@ -104,8 +104,6 @@ class Pass:
             m = self._time("cmd", "decode", dec_w.decode, "cmd", cmd, k_cmd, 0)
             self._time("cmd", "check (world)", self._cmd_check, wc, m, cmd)
             self._time("cmd", "callback (world)", wb._on_cmd, k_cmd, cmd)
-            for payload in (c1, c2):
-                self._time("clock", "check (world echo)", self._echo, wc, payload)
             while not a._clocks.empty():
                 a._clocks.get_nowait()
         for f in (wc.findings, wb.findings, a.findings):
@@ -152,14 +150,6 @@ class Pass:
             w._cmd_seq[0] = m["seq"]
         assert why is None, why
 
-    @staticmethod
-    def _echo(w, payload):
-        """The world's record of a clock it puts, and the check of it heard back."""
-        with w._lock:
-            sent = w._sent_clocks
-            sent[payload] = sent.get(payload, 0) + 1
-        w._on_clock_echo(keys.CLOCK, payload)
-
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -174,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         for key, ns in p.times.items():
             med = statistics.median(ns) - overhead
             best[key] = min(best.get(key, med), med)
-    cols = ["decode", "check (agent)", "check (world)", "check (world echo)", "callback (agent)", "callback (world)"]
+    cols = ["decode", "check (agent)", "check (world)", "callback (agent)", "callback (world)"]
     print(f"µs per message, median of {args.ticks} ticks, best of {args.repeat} (timer {overhead:.0f} ns subtracted)")
     print(f"  {'':6s}" + "".join(f"{c:>20s}" for c in cols))
     for kind in ("clock", "event", "ready", "cmd"):

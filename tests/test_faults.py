@@ -692,7 +692,7 @@ class FakeTransport:
             if _match(expr, key):
                 cb(key, payload)
 
-    def subscribe(self, key_expr, callback):
+    def subscribe(self, key_expr, callback, remote_only=False):
         item = (key_expr, callback)
         self.bus.subs.append(item)
         return _Handle(self.bus.subs, item)

@@ -405,9 +405,9 @@ class RecordingTransport:
         self._rec("put", key, payload)
         self.inner.put(key, payload)
 
-    def subscribe(self, key_expr, callback):
+    def subscribe(self, key_expr, callback, **kw):
         self._rec("subscribe", key_expr)
-        return self.inner.subscribe(key_expr, callback)
+        return self.inner.subscribe(key_expr, callback, **kw)
 
     def subscribe_pull(self, key_expr, capacity=1024):
         self._rec("subscribe", key_expr)

@@ -224,6 +224,15 @@ def test_own_puts_are_heard(bus: MemoryBus) -> None:
     assert got == ["clock"]
 
 
+def test_a_remote_only_subscriber_hears_other_transports_only(bus: MemoryBus) -> None:
+    a, b = bus.transport("r"), bus.transport("r")
+    got: list[bytes] = []
+    a.subscribe("clock", lambda k, p: got.append(p), remote_only=True)
+    a.put("clock", b"own")
+    b.put("clock", b"other")
+    assert got == [b"other"]
+
+
 def test_wildcards(bus: MemoryBus) -> None:
     a = bus.transport("r")
     star: list[str] = []

@@ -190,6 +190,22 @@ def test_own_session_hears_itself(router) -> None:
     assert r.get("selfq") == [b"me"]
 
 
+def test_a_remote_only_subscriber_hears_other_sessions_only(router) -> None:
+    ep, r = router
+    remote, every = Inbox(), Inbox()
+    r.subscribe("ro/*", remote, remote_only=True)
+    r.subscribe("ro/*", every)
+    c = ZenohTransport(RUN, connect=[ep])
+    try:
+        assert c.wait_for_subscribers("ro/1", 5)
+        r.put("ro/0", b"own")
+        c.put("ro/1", b"other")
+        assert wait_until(lambda: every.has(("ro/1", b"other")) and remote.has(("ro/1", b"other")), 5)
+        assert every.has(("ro/0", b"own")) and not remote.has(("ro/0", b"own"))
+    finally:
+        c.close()
+
+
 def test_get_through_router(router, children) -> None:
     ep, r = router
     alive = watch_alive(r)

@@ -139,7 +139,6 @@ class World:
         self._cmd_seq = [0] * n
         self._announced_ev: list[dict[int, tuple[int, int]]] = [{} for _ in range(n)]
         self._heard_ev: list[dict[int, int]] = [{} for _ in range(n)]
-        self._sent_clocks: dict[bytes, int] = {}           # clocks put, not yet heard back
         self._exits: set[int] = set()                      # agents a process fault takes away now
         self._switches: int | None = None                  # the world's wake-ups over its tick loop
 
@@ -305,16 +304,8 @@ class World:
             else:
                 heard[s] = k
 
-    def _on_clock_echo(self, key: str, payload: bytes) -> None:
-        """The world hears its own key: a clock it did not put is a forgery."""
-        with self._lock:
-            n = self._sent_clocks.get(payload)
-            if n is not None:
-                if n > 1:
-                    self._sent_clocks[payload] = n - 1
-                else:
-                    del self._sent_clocks[payload]
-                return
+    def _on_foreign_clock(self, key: str, payload: bytes) -> None:
+        """A clock another session put (the world never hears its own): a forgery."""
         m = self.dec.decode("clock", payload, key)
         if m is not None:
             self.findings.add("forged-clock", key, m["k"])
@@ -383,7 +374,7 @@ class World:
         self._handles.append(self.t.subscribe(keys.CMD_ANY, self._on_cmd))
         self._handles.append(self.t.subscribe(keys.STATS_ANY, self._on_stats))
         self._handles.append(self.t.subscribe(keys.EVENT_ANY, self._on_event))
-        self._handles.append(self.t.subscribe(keys.CLOCK, self._on_clock_echo))
+        self._handles.append(self.t.subscribe(keys.CLOCK, self._on_foreign_clock, remote_only=True))
         self._handles.append(self.t.watch_liveliness(keys.ALIVE_ANY, self._on_alive, history=True))
         self._handles.append(self.t.liveliness_token(keys.ALIVE_WORLD))
 
@@ -428,11 +419,6 @@ class World:
         with self._lock:
             payload = encode("clock", k=k, t=k * self.sc.dt, phase=phase, seqs=self.seqs, end=end)
             self._phase = phase
-            sent = self._sent_clocks
-            sent[payload] = sent.get(payload, 0) + 1
-            if len(sent) > 4096:        # (a transport that does not hear its own puts)
-                log.warning("the world does not hear its own clock; forged clocks go unnoticed")
-                sent.clear()
         self.t.put(keys.CLOCK, payload)
 
     def _arrived(self, box: dict, i: int) -> None:

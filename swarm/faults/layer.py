@@ -198,10 +198,10 @@ class FaultyTransport:
             self.counters.add(ch[0], "published")
         self.inner.put(key, payload)
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable:
+    def subscribe(self, key_expr: str, callback: SampleCallback, *, remote_only: bool = False) -> Closeable:
         """Subscribe through the inner transport, with faults applied."""
         sub = _Subscription(callback)
-        sub.inner = self.inner.subscribe(key_expr, lambda k, p: self._on_sample(sub, k, p))
+        sub.inner = self.inner.subscribe(key_expr, lambda k, p: self._on_sample(sub, k, p), remote_only=remote_only)
         return sub
 
     def subscribe_pull(self, key_expr: str, capacity: int = 1024) -> QueueInbox:

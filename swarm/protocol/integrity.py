@@ -38,7 +38,7 @@ KINDS = {
     "implausible-phase": "a phase the run does not have, or a cmd before the world opened phase 2",
     "conflict": "a second message for one (sender, tick) or (sender, seq) with other content",
     "duplicate": "the same message twice, where the run (and its fault plan) sends it once",
-    "forged-clock": "a clock the world did not put (the world hears its own key)",
+    "forged-clock": "a clock the world did not put (the world hears other sessions' clocks)",
     "clock-ahead": "a clock whose tick the world had not opened (its sense reply was older)",
     "end-then-clock": "an end of the run followed by more clocks (a forged end)",
     "unannounced-event": "an event no ready (or realtime cmd) of its sender announced",

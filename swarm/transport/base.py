@@ -59,9 +59,10 @@ class Transport(Protocol):
     def put(self, key: str, payload: bytes) -> None:
         """Publish ``payload`` on ``key`` (fire and forget)."""
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable:
+    def subscribe(self, key_expr: str, callback: SampleCallback, *, remote_only: bool = False) -> Closeable:
         """Call ``callback(key, payload)`` for every sample matching ``key_expr``
-        (Zenoh key expression syntax, e.g. ``"event/*"``)."""
+        (Zenoh key expression syntax, e.g. ``"event/*"``); with ``remote_only``
+        only those other sessions put, never this one's own."""
 
     def subscribe_pull(self, key_expr: str, capacity: int = 1024) -> Inbox:
         """Keep every sample matching ``key_expr`` in an :class:`Inbox` of

@@ -244,15 +244,16 @@ class CallbackGuard:
 class _Entry:
     """One declaration (subscriber, queryable, token or watcher) on the bus."""
 
-    __slots__ = ("owner", "kind", "full_expr", "fn", "active")
+    __slots__ = ("owner", "kind", "full_expr", "fn", "active", "remote_only")
 
     def __init__(self, owner: "MemoryTransport", kind: str, full_expr: str,
-                 fn: Callable[..., Any] | None) -> None:
+                 fn: Callable[..., Any] | None, remote_only: bool = False) -> None:
         self.owner = owner
         self.kind = kind
         self.full_expr = full_expr
         self.fn = fn
         self.active = True
+        self.remote_only = remote_only      # (a subscriber: not its own transport's puts)
 
     def close(self) -> None:
         """Undeclare this entry.  Idempotent."""
@@ -324,12 +325,14 @@ class MemoryBus:
 
     # ---- operations used by MemoryTransport ---------------------------------
 
-    def _publish(self, full_key: str, payload: bytes) -> None:
-        """Deliver ``payload`` on ``full_key`` to every matching subscriber."""
+    def _publish(self, full_key: str, payload: bytes, origin: "MemoryTransport | None" = None) -> None:
+        """Deliver ``payload`` on ``full_key`` to every matching subscriber (but those
+        of the publishing transport ``origin`` that take only remote samples)."""
         def job() -> None:
             with self._lock:
                 targets = [s for s in self._subs
-                           if key_expr_intersects(s.full_expr, full_key)]
+                           if key_expr_intersects(s.full_expr, full_key)
+                           and not (s.remote_only and s.owner is origin)]
             for sub in targets:
                 if sub.active:  # may have been undeclared by an earlier callback
                     owner = sub.owner
@@ -482,12 +485,12 @@ class MemoryTransport:
         return self._prefix + key_expr
 
     def _add(self, kind: str, key_expr: str, fn: Callable[..., Any] | None,
-             history: bool = False) -> _Entry:
+             history: bool = False, remote_only: bool = False) -> _Entry:
         """Declare a new entry of ``kind`` on ``key_expr``."""
         full = self._full(key_expr)
         if self._closed:
             raise RuntimeError(f"{self!r}: cannot declare {kind} on a closed transport")
-        entry = _Entry(self, kind, full, fn)
+        entry = _Entry(self, kind, full, fn, remote_only)
         with self._bus._lock:
             self._entries.add(entry)
         self._bus._declare(entry, history=history)
@@ -502,11 +505,12 @@ class MemoryTransport:
         if self._closed:
             logger.debug("%r: put on %r after close dropped", self, key)
             return
-        self._bus._publish(full, bytes(payload))
+        self._bus._publish(full, bytes(payload), self)
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> _Entry:
-        """Call ``callback(key, payload)`` for each sample matching ``key_expr``."""
-        return self._add("sub", key_expr, callback)
+    def subscribe(self, key_expr: str, callback: SampleCallback, *, remote_only: bool = False) -> _Entry:
+        """Call ``callback(key, payload)`` for each sample matching ``key_expr``
+        (``remote_only``: not for this transport's own puts)."""
+        return self._add("sub", key_expr, callback, remote_only=remote_only)
 
     def subscribe_pull(self, key_expr: str, capacity: int = 1024) -> QueueInbox:
         """Keep each sample matching ``key_expr`` in a :class:`QueueInbox` to pull from

@@ -675,9 +675,11 @@ class ZenohTransport:
                 return
             raise
 
-    def subscribe(self, key_expr: str, callback: SampleCallback) -> _Handle:
+    def subscribe(self, key_expr: str, callback: SampleCallback, *, remote_only: bool = False) -> _Handle:
         """Call ``callback(key, payload)`` for each sample matching
-        ``key_expr``; ``key`` is run-relative.  Exceptions are contained."""
+        ``key_expr``; ``key`` is run-relative.  Exceptions are contained.
+        ``remote_only``: not for this session's own puts (Zenoh delivers those
+        on the putting thread, inside its ``put``)."""
         full = self._full(key_expr)
         handle = self._new_handle("subscriber", key_expr)
         prefix, put_kind = self._prefix, self._z.SampleKind.PUT
@@ -695,8 +697,9 @@ class ZenohTransport:
                             callback, key, payload)
 
         try:
+            origin = {"allowed_origin": self._z.Locality.REMOTE} if remote_only else {}
             sub = self._session.declare_subscriber(
-                full, self._z.handlers.Callback(on_sample, indirect=False))
+                full, self._z.handlers.Callback(on_sample, indirect=False), **origin)
         except BaseException:
             handle.close()
             raise
