@@ -605,52 +605,46 @@ class ZenohTransport:
             self._encoding_of[key] = enc
         return enc
 
-    def _publisher(self, key: str) -> Any:
-        """Return the cached publisher of run-relative ``key`` (validated and
-        declared on first use, with its encoding); None once closed."""
-        pub = self._publishers.get(key)
-        if pub is not None:
-            return pub
+    def _declared(self, cache: dict, slot: Any, key: str, declare: Callable[[str], Any],
+                  most: int | None = None) -> Any:
+        """The entity in ``cache[slot]``, declared on first use by ``declare(full key)``
+        (run-relative ``key`` validated then); with ``most``, the oldest of a full cache
+        is dropped first (not undeclared: a call on another thread may still use it).
+        None once closed."""
+        entity = cache.get(slot)
+        if entity is not None:
+            return entity
         full = self._full(key)
-        z = self._z
         with self._lock:
             if self._closed:
                 return None
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._session.declare_publisher(
-                    full, encoding=self._encoding(key)[0],
-                    congestion_control=z.CongestionControl.BLOCK, express=self._express)
-                self._publishers[key] = pub
-        return pub
+            entity = cache.get(slot)
+            if entity is None:
+                if most is not None and len(cache) >= most:
+                    cache.pop(next(iter(cache)))
+                entity = cache[slot] = declare(full)
+        return entity
 
-    #: queriers kept per transport (one per key and timeout in use; the oldest goes first)
+    def _publisher(self, key: str) -> Any:
+        """The cached publisher of run-relative ``key``, with its encoding; None once closed."""
+        z = self._z
+        return self._declared(self._publishers, key, key, lambda full: self._session.declare_publisher(
+            full, encoding=self._encoding(key)[0], congestion_control=z.CongestionControl.BLOCK,
+            express=self._express))
+
+    #: queriers kept per transport (one per key and timeout in use)
     QUERIERS_MAX = 8
 
     def _querier(self, key: str, timeout_s: float) -> Any:
         """The cached querier of run-relative ``key`` with a ``timeout_s`` rounded up to
-        10 ms (declared on first use); None once closed.  A querier resolves its key and
-        routes once, where ``Session.get`` does it per call."""
+        10 ms; None once closed.  A querier resolves its key and routes once, where
+        ``Session.get`` does it per call."""
         timeout = math.ceil(timeout_s * 100.0) / 100.0
-        q = self._queriers.get((key, timeout))
-        if q is not None:
-            return q
-        full = self._full(key)
         z = self._z
-        with self._lock:
-            if self._closed:
-                return None
-            q = self._queriers.get((key, timeout))
-            if q is None:
-                if len(self._queriers) >= self.QUERIERS_MAX:
-                    # (dropped, not undeclared: a get on another thread may still use it)
-                    self._queriers.pop(next(iter(self._queriers)))
-                q = self._session.declare_querier(
-                    full, target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
-                    congestion_control=z.CongestionControl.BLOCK, express=self._express,
-                    timeout=timeout)
-                self._queriers[(key, timeout)] = q
-        return q
+        return self._declared(self._queriers, (key, timeout), key, lambda full: self._session.declare_querier(
+            full, target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
+            congestion_control=z.CongestionControl.BLOCK, express=self._express, timeout=timeout),
+            most=self.QUERIERS_MAX)
 
     # ---- Transport --------------------------------------------------------
 
