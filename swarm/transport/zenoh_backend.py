@@ -895,18 +895,13 @@ class ZenohTransport:
         handles.sort(key=lambda h: h.kind == "token")  # tokens last
         for handle in handles:
             handle.close()
-        for pub in list(self._publishers.values()):
-            try:
-                pub.undeclare()
-            except Exception as exc:  # noqa: BLE001
-                logger.debug("undeclare publisher: %r", exc)
-        self._publishers.clear()
-        for querier in list(self._queriers.values()):
-            try:
-                querier.undeclare()
-            except Exception as exc:  # noqa: BLE001
-                logger.debug("undeclare querier: %r", exc)
-        self._queriers.clear()
+        for cache in (self._publishers, self._queriers):
+            for entity in list(cache.values()):
+                try:
+                    entity.undeclare()
+                except Exception as exc:  # noqa: BLE001
+                    logger.debug("undeclare %r: %r", entity, exc)
+            cache.clear()
         share = max(self._close_timeout_s / 4, 0.05)
         self._sub_dispatch.stop(share)
         self._query_dispatch.stop(share)
