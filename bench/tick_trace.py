@@ -94,7 +94,7 @@ if _DIR:
         return cb
 
     _sub = _T.subscribe
-    _T.subscribe = lambda self, key_expr, callback: _sub(self, key_expr, _wrap(self, callback))
+    _T.subscribe = lambda self, key_expr, callback, **kw: _sub(self, key_expr, _wrap(self, callback), **kw)
     _qbl = _T.queryable
     _T.queryable = lambda self, key_expr, handler: _qbl(self, key_expr, _wrap(self, handler))
 
