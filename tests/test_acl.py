@@ -574,7 +574,7 @@ def _enabled_by(rule_id: str, message: str) -> set[str]:
         query = {"agent-1 lget alive/world", "agent-1 lget alive/0"}
         return {"declare_liveliness_subscriber": watch, "liveliness_query": query,
                 "liveliness_token": watch | query}[message]
-    return table[rule_id.removesuffix("-learn").rsplit("-", 1)[0]]
+    return table[rule_id.rsplit("-", 1)[0]]
 
 
 def _ablation_parties(procs: list[Party], port: int, keys_dir: Path) -> list[Party]:

@@ -243,10 +243,9 @@ def test_acl_shape():
     assert ("world", p + "stats/*") in listens          # the agents' end-of-run reports reach the world
     queries = {(s, k) for s, f, m, k in g if (f, m) == ("ingress", "query")}
     assert queries == {("world", p + "faults/tick"), *((f"agent-{i}", p + f"sense/{i}") for i in range(3))}
-    answers = {(s, k) for s, f, m, k in g if f == "ingress" and m in ("declare_queryable", "reply")}
+    answers = {(s, k) for s, f, m, k in g if m in ("declare_queryable",) or
+               (f, m) == ("ingress", "reply")}
     assert answers == {("world", p + "sense/*"), ("injector", p + "faults/tick")}   # (the injector: process faults)
-    learn = {(s, k) for s, f, m, k in g if (f, m) == ("egress", "declare_queryable")}
-    assert ("agent-1", p + "sense/*") in learn and ("agent-1", p + "sense/0") not in learn   # a querier learns of the world's queryable
     tokens = {(s, k) for s, f, m, k in g if (f, m) == ("ingress", "liveliness_token")}
     assert tokens == {("world", p + "alive/world"),
                       *((f"agent-{i}", p + f"alive/{i}") for i in range(3))}

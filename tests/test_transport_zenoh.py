@@ -220,21 +220,6 @@ def test_get_through_router(router, children) -> None:
     assert time.monotonic() - t0 < 1.0  # no matching queryable: no need to time out
 
 
-def test_gets_reuse_one_querier_per_key_and_timeout(router) -> None:
-    _, r = router
-    r.queryable("qq/*", lambda k, p: k.encode() + b":" + p)
-    before = len(r._queriers)
-    for _ in range(3):
-        assert r.get("qq/1", b"x", timeout_s=2.0) == [b"qq/1:x"]
-        assert r.get("qq/1", b"y", timeout_s=1.999999) == [b"qq/1:y"]   # (rounded up to 10 ms: the same)
-    assert len(r._queriers) == before + 1
-    for i in range(2 * ZenohTransport.QUERIERS_MAX):             # many timeouts: the cache stays bounded
-        assert r.get("qq/2", b"z", timeout_s=1.0 + i / 10) == [b"qq/2:z"]
-    assert len(r._queriers) == ZenohTransport.QUERIERS_MAX
-    with pytest.raises(ValueError, match="invalid key expression"):
-        r.get("qq//bad")
-
-
 def test_liveliness_lost_within_1s_of_sigkill(router, children) -> None:
     ep, r = router
     alive = watch_alive(r)

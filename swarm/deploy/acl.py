@@ -95,11 +95,8 @@ def _rule(rule_id: str, flows: list[str], messages: list[str], keys: list[str]) 
 #: while ``Session.put`` still works.  Delivery to a subscriber is the
 #: subscriber's ``subscribe`` capability: the declaration arrives (ingress
 #: declare_subscriber) and samples are forwarded to it (egress put).
-#: ``query``: the query arrives (ingress query), its replies are sent back to
-#: the querier (egress reply), and the router may tell the querier about
-#: matching queryables (egress declare_queryable) — without that a *declared*
-#: querier (``Session.declare_querier``, which ZenohTransport's ``get`` uses)
-#: gets its first replies, then none.  ``answer``: the queryable declaration
+#: ``query``: the query arrives (ingress query) and its replies are sent back
+#: to the querier (egress reply).  ``answer``: the queryable declaration
 #: arrives (ingress declare_queryable), queries are forwarded to it (egress
 #: query) and its replies arrive (ingress reply).  ``token``: ingress
 #: liveliness_token.  ``watch``: ingress declare_liveliness_subscriber and
@@ -107,7 +104,7 @@ def _rule(rule_id: str, flows: list[str], messages: list[str], keys: list[str]) 
 CAPABILITIES: dict[str, list[tuple[str, str]]] = {
     "publish": [("ingress", "put"), ("egress", "declare_subscriber")],
     "subscribe": [("ingress", "declare_subscriber"), ("egress", "put")],
-    "query": [("ingress", "query"), ("egress", "reply"), ("egress", "declare_queryable")],
+    "query": [("ingress", "query"), ("egress", "reply")],
     "answer": [("ingress", "declare_queryable"), ("egress", "query"), ("ingress", "reply")],
     "token": [("ingress", "liveliness_token")],
     "watch": [("ingress", "declare_liveliness_subscriber"), ("ingress", "liveliness_query"),
@@ -116,15 +113,13 @@ CAPABILITIES: dict[str, list[tuple[str, str]]] = {
 
 
 def subscriber_patterns(keys: list[str]) -> list[str]:
-    """The declarations a publisher (querier) of ``keys`` must learn of: the
-    subscribers (queryables) that match them.
+    """The subscription key expressions a publisher of ``keys`` must learn of.
 
     Declarations are checked by *inclusion* (a declared key expression must
     lie inside a rule's ``key_exprs``), so a publisher of ``…/ready/3``
     allowed to hear of subscribers on ``…/ready/3`` only would never hear of
-    the world's ``…/ready/*`` (an agent's querier of ``…/sense/3``, of the
-    world's queryable ``…/sense/*``): for a key ending in an index the
-    wildcard ``…/<kind>/*`` is added.
+    the world's ``…/ready/*``: for a key ending in an index the wildcard
+    ``…/<kind>/*`` is added.
     """
     out = set(keys)
     for k in keys:
@@ -141,19 +136,11 @@ def _capability_rules(rule_id: str, capability: str, keys: list[str]) -> list[di
         by_flow.setdefault(flow, []).append(message)
     rules = []
     for flow, msgs in sorted(by_flow.items()):
-        learn = [m for m in msgs if flow == "egress" and m in _LEARN]
-        rest = [m for m in msgs if m not in learn]
-        if rest:
-            rules.append(_rule(f"{rule_id}-{flow}", [flow], rest, keys))
-        if learn:
-            rules.append(_rule(f"{rule_id}-{flow}{'-learn' if rest else ''}", [flow], learn,
-                               subscriber_patterns(keys)))
+        if capability == "publish" and flow == "egress":
+            rules.append(_rule(f"{rule_id}-{flow}", [flow], msgs, subscriber_patterns(keys)))
+        else:
+            rules.append(_rule(f"{rule_id}-{flow}", [flow], msgs, keys))
     return rules
-
-
-#: Egress messages that tell a client of the declarations matching its keys (granted on
-#: :func:`subscriber_patterns`).
-_LEARN = ("declare_subscriber", "declare_queryable")
 
 
 #: Protocol roles of each username (``agent-i``: the agent role with id i).

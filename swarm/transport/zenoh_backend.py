@@ -20,7 +20,6 @@ from __future__ import annotations
 import atexit
 import json
 import logging
-import math
 import os
 import queue
 import socket
@@ -429,7 +428,6 @@ class ZenohTransport:
         self._lock = threading.RLock()
         self._handles: dict[int, _Handle] = {}
         self._publishers: dict[str, Any] = {}                 # run-relative key -> Publisher
-        self._queriers: dict[tuple[str, float], Any] = {}     # (key, timeout) -> Querier
         self._encodings = encodings
         self._encoding_of: dict[str, tuple[Any, Any]] = {}   # key -> (put/query, reply) Encoding
         self._closed = False
@@ -605,46 +603,24 @@ class ZenohTransport:
             self._encoding_of[key] = enc
         return enc
 
-    def _declared(self, cache: dict, slot: Any, key: str, declare: Callable[[str], Any],
-                  most: int | None = None) -> Any:
-        """The entity in ``cache[slot]``, declared on first use by ``declare(full key)``
-        (run-relative ``key`` validated then); with ``most``, the oldest of a full cache
-        is dropped first (not undeclared: a call on another thread may still use it).
-        None once closed."""
-        entity = cache.get(slot)
-        if entity is not None:
-            return entity
+    def _publisher(self, key: str) -> Any:
+        """Return the cached publisher of run-relative ``key`` (validated and
+        declared on first use, with its encoding); None once closed."""
+        pub = self._publishers.get(key)
+        if pub is not None:
+            return pub
         full = self._full(key)
+        z = self._z
         with self._lock:
             if self._closed:
                 return None
-            entity = cache.get(slot)
-            if entity is None:
-                if most is not None and len(cache) >= most:
-                    cache.pop(next(iter(cache)))
-                entity = cache[slot] = declare(full)
-        return entity
-
-    def _publisher(self, key: str) -> Any:
-        """The cached publisher of run-relative ``key``, with its encoding; None once closed."""
-        z = self._z
-        return self._declared(self._publishers, key, key, lambda full: self._session.declare_publisher(
-            full, encoding=self._encoding(key)[0], congestion_control=z.CongestionControl.BLOCK,
-            express=self._express))
-
-    #: queriers kept per transport (one per key and timeout in use)
-    QUERIERS_MAX = 8
-
-    def _querier(self, key: str, timeout_s: float) -> Any:
-        """The cached querier of run-relative ``key`` with a ``timeout_s`` rounded up to
-        10 ms; None once closed.  A querier resolves its key and routes once, where
-        ``Session.get`` does it per call."""
-        timeout = math.ceil(timeout_s * 100.0) / 100.0
-        z = self._z
-        return self._declared(self._queriers, (key, timeout), key, lambda full: self._session.declare_querier(
-            full, target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
-            congestion_control=z.CongestionControl.BLOCK, express=self._express, timeout=timeout),
-            most=self.QUERIERS_MAX)
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._session.declare_publisher(
+                    full, encoding=self._encoding(key)[0],
+                    congestion_control=z.CongestionControl.BLOCK, express=self._express)
+                self._publishers[key] = pub
+        return pub
 
     # ---- Transport --------------------------------------------------------
 
@@ -773,18 +749,19 @@ class ZenohTransport:
         queryables, no consolidation), as soon as every queryable has
         answered, or after ``timeout_s`` with what arrived; ``[]`` once closed.
 
-        :param timeout_s: deadline for the replies, s, rounded up to 10 ms (one
-            querier per key and timeout).
+        :param timeout_s: deadline for the replies, s.
         """
+        full = self._full(key)
         data = payload if isinstance(payload, bytes) else bytes(payload)
         if self._closed:
             return []
+        z = self._z
         try:
-            querier = self._querier(key, timeout_s)
-            if querier is None:
-                return []
-            replies = querier.get(payload=data if data else None,
-                                  encoding=self._encoding(key)[0] if data else None)
+            replies = self._session.get(
+                full, payload=data if data else None, encoding=self._encoding(key)[0] if data else None,
+                target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
+                congestion_control=z.CongestionControl.BLOCK, express=self._express,
+                timeout=timeout_s)
             out = []
             for reply in replies:
                 sample = reply.ok
@@ -895,13 +872,12 @@ class ZenohTransport:
         handles.sort(key=lambda h: h.kind == "token")  # tokens last
         for handle in handles:
             handle.close()
-        for cache in (self._publishers, self._queriers):
-            for entity in list(cache.values()):
-                try:
-                    entity.undeclare()
-                except Exception as exc:  # noqa: BLE001
-                    logger.debug("undeclare %r: %r", entity, exc)
-            cache.clear()
+        for pub in list(self._publishers.values()):
+            try:
+                pub.undeclare()
+            except Exception as exc:  # noqa: BLE001
+                logger.debug("undeclare publisher: %r", exc)
+        self._publishers.clear()
         share = max(self._close_timeout_s / 4, 0.05)
         self._sub_dispatch.stop(share)
         self._query_dispatch.stop(share)
