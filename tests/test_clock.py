@@ -285,3 +285,30 @@ def test_realtime_cmd_faults_reach_the_plant(tmp_path):
     c = world.cmd_faults.counts
     assert c["received"] == 3 and c["dropped"] == 1 and c["delayed"] == 1
     world.close()
+
+
+def test_an_agents_last_command_after_its_exit_at_the_end_is_no_finding(tmp_path):
+    """The end of a realtime run: the world puts its end, and an agent's last command can be
+    taken after its token is gone (it exits once it has reported).  From an agent alive when
+    the end began that is no finding; from one gone before, it is ``from-dead-agent``."""
+    sc = _load("paper-complete", ["ticks=40"])
+    bus, clock, world = _realtime_world(sc, tmp_path)
+    agent = bus.transport("rt")
+    tokens = {i: agent.liveliness_token(keys.alive(i)) for i in (0, 1)}
+    world.start_realtime()
+    for k in range(3):
+        world.realtime_tick(k)
+        agent.put(keys.cmd(0), _cmd(sc, 0, k))
+        agent.put(keys.cmd(1), _cmd(sc, 1, k))
+    tokens[1].close()                           # agent 1 leaves before the end
+
+    def on_end(key, payload):                   # (the memory bus delivers inside the world's put)
+        tokens[0].close()                       # agent 0 exits at the end ...
+        agent.put(keys.cmd(0), _cmd(sc, 0, 3))  # ... and its last command comes after
+        agent.put(keys.cmd(1), _cmd(sc, 1, 3))
+    world.realtime_tick(3)
+    agent.subscribe(keys.CLOCK, on_end)
+    world.finish(complete=True)
+    found = {(e["kind"], e["key"]) for e in world.findings.entries()}
+    assert ("from-dead-agent", keys.cmd(0)) not in found
+    assert ("from-dead-agent", keys.cmd(1)) in found

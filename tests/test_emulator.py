@@ -321,6 +321,21 @@ def test_realtime_mode_reports_rate_and_jitter(tmp_path):
 
 
 @pytest.mark.multiprocess
+def test_a_clean_realtime_run_ends_with_integrity_ok(tmp_path):
+    """An agent's last command of a realtime run may trail its exit (its token is gone when
+    the world takes it): that is no finding, and the clean run's integrity is ok."""
+    for attempt in range(2):
+        out = tmp_path / f"rt{attempt}"
+        p = subprocess.run([sys.executable, "-m", "swarm.app", "run", "paper-complete", "--mode", "realtime",
+                            "--set", "ticks=80", "--no-recording", "--out", str(out)],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        s = json.loads((out / "summary.json").read_text())
+        assert s["complete"] and s["integrity"] == "ok", s["integrity"]
+        assert "INTEGRITY" not in p.stdout + p.stderr
+
+
+@pytest.mark.multiprocess
 def test_realtime_summary_has_its_deadlines_and_its_drift_from_the_lockstep_twin(tmp_path):
     """The realtime section's counts are consistent (every robot-tick in exactly one class,
     per agent and in total; fractions in [0, 1]) and the drift is measured against the

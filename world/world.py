@@ -105,6 +105,7 @@ class World:
         self.ever_alive = np.zeros(n, dtype=bool)
         self.incarnations = np.zeros(n, dtype=np.int64)   # how often each token appeared
         self._finishing = False
+        self._alive_at_end: list[bool] = []      # who was alive when the end began (finish)
         self._waiting: dict | None = None      # the box _wait is waiting on
         self._awaited: set[int] = set()        # agents still awaited for it
         self.seqs = [0] * n
@@ -184,8 +185,8 @@ class World:
         (None: plausible): one per agent and tick, ticks in order and not ahead of the
         world's, seqs by :func:`seq_follows`, and the ready and the cmd of one tick
         with one seq."""
-        if not self.alive[i]:
-            return "from-dead-agent"
+        if not self.alive[i] and not (self._finishing and self._alive_at_end[i]):
+            return "from-dead-agent"     # (at the end, an agent's last messages may trail its exit)
         if k > self.k:
             return "implausible-tick"
         lk, raw = last[i]
@@ -830,8 +831,9 @@ class World:
 
     def finish(self, complete: bool) -> dict:
         """Tell agents the run is over, write the results (also after a failure)."""
-        self._finishing = True
         alive_at_end = self.alive.tolist()
+        self._alive_at_end = alive_at_end
+        self._finishing = True
         self.rec.extra["alive_before_end"] = alive_at_end
         try:
             self._clock(self.k, 0, end=True)
