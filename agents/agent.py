@@ -193,7 +193,6 @@ class Agent:
         self._cond = threading.Condition()
         self._inbox: dict[int, dict[int, int]] = {j: {} for j in self.nbrs}   # j -> seq -> tick
         self._slot = {j: a for a, j in enumerate(self.nbrs)}
-        self._event_keys = {keys.event(j): j for j in self.nbrs}   # (the keys it subscribes to)
         # Seqs received from j (-> the tick of the first copy) above _floor[j], the newest
         # seq the controller has applied from j: anything at or below it can change
         # nothing (the controller keeps the newest memory), so it holds only events in
@@ -239,9 +238,7 @@ class Agent:
             self._ticks_heard += 1
 
     def _on_event(self, key: str, payload: bytes) -> None:
-        j = self._event_keys.get(key)
-        if j is None:
-            j = self.codec.index(key, "event")
+        j = self.codec.index(key, "event")
         if j is None:
             self.dec.reject(key, "key")
             return

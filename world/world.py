@@ -104,8 +104,7 @@ class World:
         self.alive = np.zeros(n, dtype=bool)
         self.ever_alive = np.zeros(n, dtype=bool)
         self.incarnations = np.zeros(n, dtype=np.int64)   # how often each token appeared
-        self._finishing = False
-        self._alive_at_end: list[bool] = []      # who was alive when the end began (finish)
+        self._alive_at_end: list[bool] | None = None   # who was alive when the end began (finish)
         self._waiting: dict | None = None      # the box _wait is waiting on
         self._awaited: set[int] = set()        # agents still awaited for it
         self.seqs = [0] * n
@@ -142,6 +141,11 @@ class World:
         self._heard_ev: list[dict[int, int]] = [{} for _ in range(n)]
         self._exits: set[int] = set()                      # agents a process fault takes away now
         self._switches: int | None = None                  # the world's wake-ups over its tick loop
+
+    @property
+    def _finishing(self) -> bool:
+        """Whether the end of the run has begun (:meth:`finish`)."""
+        return self._alive_at_end is not None
 
     # -- callbacks ---------------------------------------------------------------
 
@@ -831,9 +835,7 @@ class World:
 
     def finish(self, complete: bool) -> dict:
         """Tell agents the run is over, write the results (also after a failure)."""
-        alive_at_end = self.alive.tolist()
-        self._alive_at_end = alive_at_end
-        self._finishing = True
+        alive_at_end = self._alive_at_end = self.alive.tolist()     # (from here on: finishing)
         self.rec.extra["alive_before_end"] = alive_at_end
         try:
             self._clock(self.k, 0, end=True)

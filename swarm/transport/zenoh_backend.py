@@ -243,22 +243,18 @@ class _ZenohInbox:
     subscriber (``close``, or closing the transport) ends a waiting ``recv``.
     """
 
-    __slots__ = ("_handle", "_h", "_prefix", "_put", "_key")
+    __slots__ = ("_handle", "_h", "_prefix", "_put")
 
     #: thread hand-offs of a sample on its way to the puller: Zenoh's receive thread to it
     hops = 1
 
-    def __init__(self, handle: _Handle, channel: Any, prefix: str, put_kind: Any, key: str | None = None) -> None:
+    def __init__(self, handle: _Handle, channel: Any, prefix: str, put_kind: Any) -> None:
         self._handle, self._h, self._prefix, self._put = handle, channel, prefix, put_kind
-        self._key = key             # the one key an exact (wildcard-free) subscription hears
 
     def _sample(self, sample: Any) -> tuple[str, bytes] | None:
         if sample is None or sample.kind != self._put:
             return None
-        key = self._key
-        if key is None:
-            key = strip_prefix(self._prefix, str(sample.key_expr))
-        return key, sample.payload.to_bytes()
+        return strip_prefix(self._prefix, str(sample.key_expr)), sample.payload.to_bytes()
 
     def try_recv(self) -> tuple[str, bytes] | None:
         while self._handle.active:
@@ -690,8 +686,7 @@ class ZenohTransport:
             handle.close()
             raise
         self._attach(handle, sub)
-        exact = "*" not in key_expr
-        return _ZenohInbox(handle, sub.handler, self._prefix, self._z.SampleKind.PUT, key_expr if exact else None)
+        return _ZenohInbox(handle, sub.handler, self._prefix, self._z.SampleKind.PUT)
 
     def queryable(self, key_expr: str, handler: QueryHandler) -> _Handle:
         """Answer ``get`` on ``key_expr`` with ``handler(key, payload)``; a
