@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from swarm.transport import Inbox, MemoryBus, Transport
+from swarm.transport import Deferred, Inbox, MemoryBus, Transport
 from swarm.transport.memory import (
     CallbackGuard,
     key_expr_intersects,
@@ -343,6 +343,33 @@ def test_get_with_wildcard_key(bus: MemoryBus) -> None:
     a.queryable("sense/1", lambda k, p: b"1")
     a.queryable("sense/2", lambda k, p: b"2")
     assert sorted(a.get("sense/*")) == [b"1", b"2"]
+
+
+def test_a_deferred_reply_comes_when_resolved_and_none_after_the_timeout(bus: MemoryBus) -> None:
+    world, agent = bus.transport("r"), bus.transport("r")
+    held: list[Deferred] = []
+
+    def hold(key: str, payload: bytes) -> Deferred:
+        held.append(Deferred())
+        return held[-1]
+
+    world.queryable("sense/1", hold)
+    threading.Timer(0.05, lambda: held[0].resolve(b"later")).start()
+    t0 = time.monotonic()
+    assert agent.get_async("sense/1", b"q", timeout_s=5.0).result() == [b"later"]
+    assert time.monotonic() - t0 < 2.0              # when resolved, not at the timeout
+    assert agent.get("sense/1", timeout_s=0.05) == []   # never resolved: nothing, after the timeout
+    held[1].resolve(b"too late")                        # (goes nowhere, raises nothing)
+    held[1].resolve(b"twice")
+    assert world.callback_errors == 0
+
+
+def test_a_deferred_resolved_before_it_is_bound_still_replies() -> None:
+    d, got = Deferred(), []
+    d.resolve(b"early")
+    d.bind(got.append)
+    d.resolve(b"again")
+    assert got == [b"early"]
 
 
 def test_raising_or_bad_handler_is_contained(bus: MemoryBus) -> None:

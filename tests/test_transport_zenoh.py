@@ -25,6 +25,7 @@ from typing import Any, Callable, Iterator
 
 import pytest
 
+from swarm.transport.base import Deferred
 from swarm.transport.memory import key_expr_intersects, validate_key_expr
 from swarm.transport.zenoh_backend import (
     ZenohTransport,
@@ -437,6 +438,31 @@ def test_get_from_a_subscriber_callback_reaches_own_queryable(router) -> None:
         r.put("clock", b"")
         assert wait_until(lambda: got.snapshot() == [[b"pose"]], 3)
         assert time.monotonic() - t0 < 1.5  # answered, not timed out
+    finally:
+        c.close()
+
+
+def test_a_query_sent_ahead_is_answered_when_its_deferred_reply_is_resolved(router) -> None:
+    """get_async returns at once; the queryable holds the query (a Deferred) and
+    replies from another thread; an unresolved one ends at the querier's timeout."""
+    ep, r = router
+    c = ZenohTransport(RUN, connect=[ep])
+    held: list = []
+    try:
+        r.queryable("sense/*", lambda k, p: held.append(Deferred()) or held[-1])
+        assert c.wait_for_router(5)
+        t0 = time.monotonic()
+        pending = c.get_async("sense/1", b"q", timeout_s=5.0)
+        assert time.monotonic() - t0 < 0.5                      # returned before any reply
+        assert wait_until(lambda: len(held) == 1, 3)
+        threading.Timer(0.2, lambda: held[0].resolve(b"opened")).start()
+        assert pending.result() == [b"opened"]
+        assert time.monotonic() - t0 < 3.0                      # the reply, not the timeout
+        t1 = time.monotonic()
+        assert c.get_async("sense/2", b"q", timeout_s=0.5).result() == []
+        assert 0.3 < time.monotonic() - t1 < 3.0
+        held[1].resolve(b"late")                                # (after the timeout: dropped)
+        assert r.callback_errors == 0
     finally:
         c.close()
 

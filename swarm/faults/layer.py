@@ -25,7 +25,7 @@ from typing import Any, Callable, Mapping
 from swarm.clock import WALL, Clock
 from swarm.faults.plan import CHANNELS, WORLD, Decision, FaultPlan, decide, max_sense_delay_ticks
 from swarm.protocol import keys
-from swarm.transport.base import (Closeable, LivelinessCallback, QueryHandler, SampleCallback,
+from swarm.transport.base import (Closeable, LazyGet, LivelinessCallback, QueryHandler, SampleCallback,
                                   Transport)
 from swarm.transport.inbox import QueueInbox
 
@@ -224,6 +224,10 @@ class FaultyTransport:
     def queryable(self, key_expr: str, handler: QueryHandler) -> Closeable:
         """Passed through unchanged (sense faults act at the querying agent)."""
         return self.inner.queryable(key_expr, handler)
+
+    def get_async(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> LazyGet:
+        """:meth:`get` when the result is asked for: a sense fault acts at the tick of the query."""
+        return LazyGet(self.get, key, payload, timeout_s)
 
     def get(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> list[bytes]:
         """Query through the inner transport; sense faults applied (module

@@ -6,8 +6,11 @@ import Zenoh; :class:`ZenohTransport` imports it when the first one is made.
 
 from swarm.transport.base import (
     Closeable,
+    Deferred,
     Inbox,
+    LazyGet,
     LivelinessCallback,
+    PendingReplies,
     QueryHandler,
     SampleCallback,
     Transport,
@@ -29,10 +32,13 @@ from swarm.transport.zenoh_backend import (
 
 __all__ = [
     "Closeable",
+    "Deferred",
     "Inbox",
+    "LazyGet",
     "LivelinessCallback",
     "MemoryBus",
     "MemoryTransport",
+    "PendingReplies",
     "QueryHandler",
     "SampleCallback",
     "Transport",

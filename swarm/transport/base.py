@@ -18,18 +18,72 @@ bounded :class:`Inbox` until the thread that needs them takes them.
 
 from __future__ import annotations
 
+import threading
 from typing import Callable, Protocol, runtime_checkable
 
 #: ``callback(key, payload)`` for a subscription; ``key`` is run-relative.
 SampleCallback = Callable[[str, bytes], None]
-#: ``handler(key, payload) -> reply`` for a queryable; ``None`` means no reply.
-QueryHandler = Callable[[str, bytes], "bytes | None"]
+#: ``handler(key, payload) -> reply`` for a queryable; ``None`` means no reply,
+#: a :class:`Deferred` a reply given later.
+QueryHandler = Callable[[str, bytes], "bytes | Deferred | None"]
 #: ``callback(key, alive)`` for liveliness changes; ``key`` is run-relative.
 LivelinessCallback = Callable[[str, bool], None]
 
 
 class Closeable(Protocol):
     def close(self) -> None: ...
+
+
+class Deferred:
+    """A query's reply given later: a handler returns one at once and calls
+    :meth:`resolve` once, from any thread (None: no reply).  The query stays
+    open until then, or until the querier's timeout."""
+
+    __slots__ = ("_lock", "_send", "_value", "_done")
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._send: Callable[[bytes | None], None] | None = None
+        self._value: bytes | None = None
+        self._done = False
+
+    def resolve(self, payload: bytes | None) -> None:
+        """Reply with ``payload`` (None: none); a second call is ignored."""
+        with self._lock:
+            if self._done:
+                return
+            self._done, self._value, send = True, payload, self._send
+        if send is not None:
+            send(payload)
+
+    def bind(self, send: Callable[[bytes | None], None]) -> None:
+        """(backend) How to send the reply: at once if it was resolved already."""
+        with self._lock:
+            if not self._done:
+                self._send = send
+                return
+            value = self._value
+        send(value)
+
+
+class PendingReplies(Protocol):
+    """The replies of a query sent by :meth:`Transport.get_async`."""
+
+    def result(self) -> list[bytes]:
+        """The reply payloads, waiting for them up to the query's timeout."""
+
+
+class LazyGet:
+    """``get_async`` of a backend whose queries do not overlap the caller's work:
+    the query is sent when its result is asked for, as :meth:`Transport.get`."""
+
+    __slots__ = ("_get", "_args")
+
+    def __init__(self, get: Callable[..., list[bytes]], key: str, payload: bytes, timeout_s: float) -> None:
+        self._get, self._args = get, (key, payload, timeout_s)
+
+    def result(self) -> list[bytes]:
+        return self._get(*self._args)
 
 
 @runtime_checkable
@@ -73,6 +127,10 @@ class Transport(Protocol):
 
     def get(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> list[bytes]:
         """Query ``key`` and return the reply payloads (empty list on timeout)."""
+
+    def get_async(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> PendingReplies:
+        """Query ``key`` and return at once; the replies are the result's (a backend
+        may send the query only then: :class:`LazyGet`)."""
 
     def liveliness_token(self, key: str) -> Closeable:
         """Declare presence on ``key`` (e.g. ``"alive/3"``) until closed."""

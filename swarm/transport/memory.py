@@ -38,6 +38,8 @@ from typing import Any, Callable
 
 from swarm.errors import Stop
 from swarm.transport.base import (
+    Deferred,
+    LazyGet,
     LivelinessCallback,
     QueryHandler,
     SampleCallback,
@@ -340,8 +342,9 @@ class MemoryBus:
                     owner._guard.call("subscriber", key, sub.fn, key, payload)
         self._dispatch(job)
 
-    def _query(self, full_key: str, payload: bytes) -> list[bytes]:
-        """Call every matching queryable now and return their replies."""
+    def _query(self, full_key: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        """Call every matching queryable now and return their replies (a deferred
+        one waited for up to ``timeout_s``)."""
         with self._lock:
             targets = [q for q in self._queryables
                        if key_expr_intersects(q.full_expr, full_key)]
@@ -352,8 +355,10 @@ class MemoryBus:
             owner = q.owner
             key = strip_prefix(owner._prefix, full_key)
             reply = owner._guard.call("queryable", key, _checked_handler(q.fn), key, payload)
+            if isinstance(reply, Deferred):
+                reply = _wait_deferred(reply, timeout_s)
             if reply is not None:
-                replies.append(reply)
+                replies.append(bytes(reply))
         return replies
 
     def _declare(self, entry: _Entry, history: bool = False) -> None:
@@ -430,17 +435,26 @@ class MemoryBus:
             self._undeclare(entry)
 
 
-def _checked_handler(fn: QueryHandler) -> Callable[[str, bytes], bytes | None]:
-    """Wrap a query handler so that a non-bytes reply counts as an error."""
-    def run(key: str, payload: bytes) -> bytes | None:
+def _checked_handler(fn: QueryHandler) -> Callable[[str, bytes], "bytes | Deferred | None"]:
+    """Wrap a query handler so that a reply other than bytes or a Deferred counts as an error."""
+    def run(key: str, payload: bytes) -> "bytes | Deferred | None":
         reply = fn(key, payload)
-        if reply is None:
-            return None
+        if reply is None or isinstance(reply, Deferred):
+            return reply
         if isinstance(reply, (bytes, bytearray, memoryview)):
             return bytes(reply)
         raise TypeError(f"query handler returned {type(reply).__name__}, "
                         "expected bytes or None")
     return run
+
+
+def _wait_deferred(d: Deferred, timeout_s: float) -> bytes | None:
+    """A deferred reply, waited for (None if none came within ``timeout_s``)."""
+    done, box = threading.Event(), []
+    d.bind(lambda payload: (box.append(payload), done.set()))
+    if not done.wait(timeout_s):
+        d.resolve(None)                  # (the query timed out: a later reply goes nowhere)
+    return box[0] if box else None
 
 
 class MemoryTransport:
@@ -528,13 +542,17 @@ class MemoryTransport:
     def get(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> list[bytes]:
         """Call the matching queryables now and return their replies.
 
-        :param timeout_s: ignored (delivery is synchronous); kept for the
-            Protocol.
+        :param timeout_s: how long a deferred reply is waited for (the
+            rest is delivered synchronously).
         """
         full = self._full(key)
         if self._closed:
             return []
-        return self._bus._query(full, bytes(payload))
+        return self._bus._query(full, bytes(payload), timeout_s)
+
+    def get_async(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> LazyGet:
+        """:meth:`get` when the result is asked for (the bus delivers synchronously)."""
+        return LazyGet(self.get, key, payload, timeout_s)
 
     def liveliness_token(self, key: str) -> _Entry:
         """Declare presence on ``key`` until the token (or transport) closes."""

@@ -28,7 +28,7 @@ import time
 from types import ModuleType
 from typing import Any, Callable, Iterable, Sequence
 
-from swarm.transport.base import LivelinessCallback, QueryHandler, SampleCallback
+from swarm.transport.base import Deferred, LivelinessCallback, QueryHandler, SampleCallback
 from swarm.transport.memory import (
     CallbackGuard,
     run_prefix,
@@ -293,6 +293,33 @@ class _ZenohInbox:
 
     def close(self) -> None:
         self._handle.close()
+
+
+class _PendingGet:
+    """The replies of :meth:`ZenohTransport.get_async`: Zenoh's reply channel, read on ``result``."""
+
+    __slots__ = ("_replies", "_owner")
+
+    def __init__(self, replies: Any, owner: "ZenohTransport") -> None:
+        self._replies, self._owner = replies, owner
+
+    def result(self) -> list[bytes]:
+        replies, self._replies = self._replies, None
+        if replies is None:
+            return []
+        out = []
+        try:
+            for reply in replies:
+                sample = reply.ok
+                if sample is not None:
+                    out.append(sample.payload.to_bytes())
+                else:
+                    logger.debug("%r: error reply: %r", self._owner, reply.err.payload.to_bytes())
+        except Exception:
+            if self._owner.closed:
+                return []
+            raise
+        return out
 
 
 _STOP = object()
@@ -698,20 +725,29 @@ class ZenohTransport:
         prefix, express = self._prefix, self._express
         encoding = self._encoding(key_expr)[1]
 
-        def answer(query: Any, key: str, payload: bytes) -> None:  # dispatcher
+        def send(query: Any, reply: Any) -> None:
             try:
-                if handle.active:
-                    reply = handler(key, payload)
-                    if reply is not None:
-                        if not isinstance(reply, (bytes, bytearray, memoryview)):
-                            raise TypeError(f"query handler returned "
-                                            f"{type(reply).__name__}, expected bytes or None")
-                        query.reply(query.key_expr, bytes(reply), encoding=encoding, express=express)
+                if reply is not None and handle.active:
+                    if not isinstance(reply, (bytes, bytearray, memoryview)):
+                        raise TypeError(f"query handler returned "
+                                        f"{type(reply).__name__}, expected bytes, a Deferred or None")
+                    query.reply(query.key_expr, bytes(reply), encoding=encoding, express=express)
             finally:
                 try:
                     query.drop()  # finalise now, so the querier need not time out
                 except Exception:  # noqa: BLE001
                     pass
+
+        def answer(query: Any, key: str, payload: bytes) -> None:  # dispatcher
+            reply = None
+            try:
+                if handle.active:
+                    reply = handler(key, payload)
+            finally:
+                if isinstance(reply, Deferred):
+                    reply.bind(lambda later: self._guard.call("queryable", key, send, query, later))
+                else:
+                    send(query, reply)
 
         def on_query(query: Any) -> None:  # Zenoh network thread
             try:
@@ -746,30 +782,27 @@ class ZenohTransport:
 
         :param timeout_s: deadline for the replies, s.
         """
+        return self.get_async(key, payload, timeout_s).result()
+
+    def get_async(self, key: str, payload: bytes = b"", timeout_s: float = 1.0) -> "_PendingGet":
+        """Send the query now and return; its replies are the result's, so the query's round trip
+        overlaps the caller's work (and a queryable may hold it: :class:`Deferred`)."""
         full = self._full(key)
         data = payload if isinstance(payload, bytes) else bytes(payload)
         if self._closed:
-            return []
+            return _PendingGet(None, self)
         z = self._z
         try:
-            replies = self._session.get(
+            handler = self._session.get(
                 full, payload=data if data else None, encoding=self._encoding(key)[0] if data else None,
                 target=z.QueryTarget.ALL, consolidation=z.ConsolidationMode.NONE,
                 congestion_control=z.CongestionControl.BLOCK, express=self._express,
                 timeout=timeout_s)
-            out = []
-            for reply in replies:
-                sample = reply.ok
-                if sample is not None:
-                    out.append(sample.payload.to_bytes())
-                else:
-                    logger.debug("%r: error reply on %r: %r", self, key,
-                                 reply.err.payload.to_bytes())
-            return out
         except Exception:
             if self._closed:
-                return []
+                return _PendingGet(None, self)
             raise
+        return _PendingGet(handler, self)
 
     def liveliness_token(self, key: str) -> _Handle:
         """Declare presence on ``key`` until the token or the session closes
