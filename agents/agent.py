@@ -219,6 +219,9 @@ class Agent:
         self._world_k = -1         # the world's tick in the last sense reply older than its clock
         self._first_seq_sync = True
         self._unseen = False       # the last sense lacked a neighbour never seen (range limit)
+        self._asked: tuple[int, Any, float] | None = None   # (tick, replies, time): the sense query sent with the last cmd
+        self._ask_timeout_s = 2 * sc.emulator["phase_timeout_s"] + 1.0   # (the world may wait a phase for the others)
+        self._ask_fresh_s = 0.5 * sc.emulator["phase_timeout_s"]         # (well before the world times it out)
 
     # -- what comes in -----------------------------------------------------------
     # The clock and the neighbours' events are pulled by the agent's own thread from
@@ -389,9 +392,16 @@ class Agent:
         now = self.clock.now
         deadline = now() + self.sc.emulator["phase_timeout_s"]
         oldest = k - self.options.sense_delay_max_ticks
+        asked, self._asked = self._asked, None
+        # The reply to the query sent with the last cmd came as the world opened tick k.
+        # Taken late (the world may have timed this agent out and moved on), ask again.
+        early = asked is not None and asked[0] == k and now() - asked[2] <= self._ask_fresh_s
         while now() < deadline and not self._world_lost.is_set():
-            replies = self.t.get(self._k_sense, q, timeout_s=max(0.05, deadline - now()))
-            self.counts.sent += 1
+            if early:
+                replies = asked[1].result()
+            else:
+                replies = self.t.get(self._k_sense, q, timeout_s=max(0.05, deadline - now()))
+                self.counts.sent += 1
             self.counts.received(None, len(replies))
             if not replies and self.options.sense_faulty:
                 return None               # the fault layer has no reply for this tick: a dropout
@@ -415,9 +425,10 @@ class Agent:
                 with self._clock_lock:
                     self._clock_check.confirm(k)
                 return parsed
-            if behind is not None:
+            if behind is not None and not early:
                 self._world_k = behind
                 return AHEAD
+            early = False                 # (no reply of tick k to the early query: ask now)
         self.stats.sense_failures += 1
         self.findings.add("sense-failure", self._k_sense, k)
         return None
@@ -642,6 +653,16 @@ class Agent:
             return
         self._put(self._k_cmd, self._command(k))
         self.stats.ticks += 1
+        self._ask_ahead(k + 1)
+
+    def _ask_ahead(self, k: int) -> None:
+        """Send tick k's sense query with the cmd that lets the world open it: the world
+        answers it as it opens tick k, so the reply is in when the clock comes
+        (lockstep; a backend without asynchronous queries sends it only then)."""
+        if k < self.sc.ticks and not (self._realtime or self.options.sense_faulty):
+            q = encode("sense_q", i=self.i, k=k, nbrs=self.nbrs, ahead=True)
+            self._asked = (k, self.t.get_async(self._k_sense, q, timeout_s=self._ask_timeout_s), self.clock.now())
+            self.counts.sent += 1
 
     def _command(self, k: int) -> bytes:
         """Update the controller and encode tick k's ``cmd``: its input, the command and its telemetry."""

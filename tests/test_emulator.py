@@ -243,6 +243,10 @@ def test_processes_reproduce_reference(tmp_path, name, sets):
     assert code == 0 and s is not None and s["complete"], (code, s and s.get("complete"))
     ref_s, ref_a = _ref(name, sets)
     assert_equivalent(ref_s, ref_a, s, results.read_trajectory(out))
+    # Most senses came from the query an agent sent with its previous cmd (the rest were
+    # asked after the world had opened the tick: the same reply).
+    n, ticks = _load(name, sets).n, s["ticks"]
+    assert s["lockstep_timing"]["senses_ahead"] > 0.5 * n * (ticks - 1), s["lockstep_timing"]
     assert _no_leftovers(run_name) == []
     launch_meta = json.loads((out / "launch.json").read_text())
     assert len(launch_meta["pids"]) == 2 + _load(name, sets).n

@@ -207,3 +207,119 @@ def test_an_event_ahead_of_the_clocks_taken_in_takes_its_clock_in_first():
     ag._drain_events()
     assert ag._clock_check.tick == 30 and ag._inbox[j] == {2: 30}
     assert not ag.findings.entries()
+
+
+def test_the_world_answers_a_sense_query_sent_ahead_as_it_opens_that_tick(tmp_path):
+    """An agent sends tick k + 1's sense query with its cmd of tick k: the world holds
+    it and answers it with tick k + 1's positions as it opens that tick.  A query
+    for the open tick, one not marked ahead and one further ahead are answered at
+    once, with the open tick's; the held query of an agent the world does not wait
+    for at that tick (frozen) and what is held when the run ends get no reply."""
+    import msgpack
+    from swarm.transport import MemoryBus
+    from world.world import World
+    sc = _load("paper-complete", ["ticks=20"])
+    bus = MemoryBus()
+    world = World(sc, bus.transport("t"), tmp_path)
+    world.start()
+    agent = bus.transport("t")
+
+    def q(k, **kw):
+        return encode("sense_q", i=0, k=k, nbrs=[1, 2], **kw)
+
+    def ask(payload, out):
+        th = threading.Thread(target=lambda: out.extend(agent.get("sense/0", payload, timeout_s=10.0)))
+        th.start()
+        return th
+
+    world._snapshot(3, record=False)
+    early: list = []
+    th = ask(q(4, ahead=True), early)
+    for now in (q(3, ahead=True), q(4), q(6, ahead=True)):
+        assert msgpack.unpackb(agent.get("sense/0", now)[0])["k"] == 3
+    p3 = msgpack.unpackb(agent.get("sense/0", q(3))[0])["p"]
+    th.join(0.2)
+    assert th.is_alive() and early == []               # held: tick 4 is not open
+    world.phys.step(np.full((sc.n, 2), 0.1), np.ones(sc.n, dtype=bool))
+    world._snapshot(4, record=False)
+    world._answer_asked([True] * sc.n)                 # (run_lockstep: as it opens the tick, for whom it waits)
+    th.join(5.0)
+    m = msgpack.unpackb(early[0])
+    assert m["k"] == 4 and early == agent.get("sense/0", q(4)) and world._senses_ahead == 1
+    assert m["p"] != p3 and m["p"] == world._plist[0]   # tick 4's positions, after the step
+    frozen: list = []
+    th = ask(q(5, ahead=True), frozen)
+    th.join(0.2)
+    world._snapshot(5, record=False)
+    world._answer_asked([False] + [True] * (sc.n - 1))   # agent 0 is not waited for (frozen by the plan)
+    th.join(5.0)
+    assert not th.is_alive() and frozen == [] and world._senses_ahead == 1
+    late: list = []
+    th = ask(q(6, ahead=True), late)
+    th.join(0.2)
+    world._alive_at_end = world.alive.tolist()         # the end begins (World.finish)
+    world._answer_asked()
+    th.join(5.0)
+    assert not th.is_alive() and late == [] and world._senses_ahead == 1
+    world.close()
+
+
+def test_an_agent_takes_the_reply_it_asked_ahead_for_only_for_that_tick_and_only_in_time():
+    """After its cmd of tick k an agent sends tick k + 1's query (``ahead``); on clock
+    k + 1 it takes that reply without asking again.  A reply it takes after half
+    the phase timeout (the world may have timed it out and moved on) is not
+    trusted: it asks again, as for a clock it had not asked ahead for."""
+    import msgpack
+    from agents.agent import Agent
+    from swarm.clock import FakeClock
+    from swarm.transport.inbox import QueueInbox
+    sc = _load("paper-complete")
+
+    def sense(k):
+        return encode("sense", i=0, k=k, p=[0.1, 0.2], theta=0.0, r=[[0.5 * (j + 1), 0.3] for j in range(5)])
+
+    class Pending:
+        def __init__(self, k):
+            self.k = k
+
+        def result(self):
+            return [sense(self.k)]
+
+    class T(_NullTransport):
+        def __init__(self):
+            self.gets, self.asks = [], []
+
+        def subscribe_pull(self, key, capacity=1024):
+            return QueueInbox(capacity)
+
+        def watch_liveliness(self, key, cb, history=True):
+            cb(key, True)
+            return QueueInbox(1)
+
+        def liveliness_token(self, key):
+            return QueueInbox(1)
+
+        def get(self, key, payload=b"", timeout_s=1.0):
+            m = msgpack.unpackb(payload)
+            self.gets.append((m["k"], m.get("ahead", False)))
+            return [sense(m["k"])]
+
+        def get_async(self, key, payload=b"", timeout_s=1.0):
+            m = msgpack.unpackb(payload)
+            self.asks.append((m["k"], m.get("ahead", False)))
+            return Pending(m["k"])
+    t, clock = T(), FakeClock(10.0)
+    ag = Agent(sc, 0, t, clock=clock)
+    ag.start(1.0)
+    seqs = [0] * sc.n
+    assert ag.phase1(4, seqs) and t.gets == [(4, False)]      # nothing asked ahead yet: it asks
+    ag.phase2(4, seqs)
+    assert t.asks == [(5, True)]                              # with its cmd: tick 5's query
+    assert ag.phase1(5, seqs) and t.gets == [(4, False)]      # taken, not asked again
+    ag.phase2(5, seqs)
+    assert t.asks == [(5, True), (6, True)]
+    clock.advance(0.6 * sc.emulator["phase_timeout_s"])      # the clock of tick 6 comes late
+    assert ag.phase1(6, seqs) and t.gets == [(4, False), (6, False)]
+    ag.phase2(6, seqs)
+    assert ag.phase1(9, seqs) and t.gets[-1] == (9, False)    # asked for 7, acting on 9: asks for 9
+    assert ag.stats.sense_failures == 0 and ag.findings.entries() == []

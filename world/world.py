@@ -43,6 +43,7 @@ from swarm.protocol.integrity import Findings, seq_follows, summary as integrity
 from swarm.sim.deadlines import Deadlines
 from swarm.sim.physics import Physics
 from swarm.sim.recorder import Recorder
+from swarm.transport.base import Deferred
 from swarm.transport.counts import thread_switches
 
 log = logging.getLogger("swarm.world")
@@ -141,6 +142,8 @@ class World:
         self._heard_ev: list[dict[int, int]] = [{} for _ in range(n)]
         self._exits: set[int] = set()                      # agents a process fault takes away now
         self._switches: int | None = None                  # the world's wake-ups over its tick loop
+        self._asked: dict[int, tuple[Deferred, list]] = {}  # agent -> its sense query for the next tick
+        self._senses_ahead = 0                             # sense queries answered as their tick opened
 
     @property
     def _finishing(self) -> bool:
@@ -157,7 +160,7 @@ class World:
             self.dec.reject(key, "key")
         return i
 
-    def _on_sense(self, key: str, payload: bytes) -> bytes | None:
+    def _on_sense(self, key: str, payload: bytes) -> bytes | Deferred | None:
         i = self._index(key, "sense")
         if i is None:
             return None
@@ -165,6 +168,38 @@ class World:
         if q is None:
             return None
         nbrs = q["nbrs"]
+        if self.mode == "lockstep":
+            with self._lock:
+                if q.get("ahead") and q["k"] == self.k + 1 and self._alive_at_end is None:
+                    # Asked with the agent's cmd: answered as the next tick opens (_answer_asked).
+                    d, old = Deferred(), self._asked.get(i)
+                    self._asked[i] = (d, nbrs)
+                else:
+                    d = None
+            if d is not None:
+                if old is not None:
+                    old[0].resolve(None)         # (one held query per agent: a second one replaces it)
+                return d
+        return self._sense_reply(i, nbrs)
+
+    def _answer_asked(self, expect: list | None = None) -> None:
+        """Answer the sense queries held for the tick that just opened, of the agents it
+        waits for (``expect``); the others' (frozen, gone), and all at the end, get no
+        reply: an agent that acts on that tick later asks again, and learns that the
+        world has moved on."""
+        with self._lock:
+            held, self._asked = self._asked, {}
+        answered = 0
+        for i, (d, nbrs) in held.items():
+            if expect is not None and expect[i]:
+                d.resolve(self._sense_reply(i, nbrs))
+                answered += 1
+            else:
+                d.resolve(None)
+        self._senses_ahead += answered
+
+    def _sense_reply(self, i: int, nbrs: list) -> bytes:
+        """Agent i's ``sense`` of its neighbours ``nbrs`` at the open tick."""
         with self._lock:
             p, theta, k, plist, thlist = self._p, self._theta, self.k, self._plist, self._thlist
         if self.sense_filter is None:
@@ -608,6 +643,7 @@ class World:
                             self._note_state(k, i, "frozen")
                         elif self.alive[i]:
                             self._note_state(k, i, "alive", only_after="frozen")
+                self._answer_asked(expect.tolist())
                 t0 = self.clock.now()
                 self._clock(k, 1)
                 if one_phase:
@@ -641,7 +677,7 @@ class World:
             self._flush(pending, post=False)     # interrupted: keep the last tick's controls
             # (a tick whose state was recorded but whose commands never came is not written)
             self.rec.keep(stepped + 1)
-            self.rec.extra["lockstep_timing"] = metrics.lockstep_timing(timing)
+            self.rec.extra["lockstep_timing"] = dict(metrics.lockstep_timing(timing), senses_ahead=self._senses_ahead)
             sw = thread_switches()[0]
             self._switches = sw - sw0 if sw >= 0 and sw0 >= 0 else None
 
@@ -836,6 +872,7 @@ class World:
     def finish(self, complete: bool) -> dict:
         """Tell agents the run is over, write the results (also after a failure)."""
         alive_at_end = self._alive_at_end = self.alive.tolist()     # (from here on: finishing)
+        self._answer_asked()
         self.rec.extra["alive_before_end"] = alive_at_end
         try:
             self._clock(self.k, 0, end=True)
@@ -984,6 +1021,10 @@ class World:
                 log.warning("logging the faults live failed: %s", exc)
 
     def close(self) -> None:
+        with self._lock:
+            held, self._asked = self._asked, {}
+        for d, _ in held.values():
+            d.resolve(None)
         for h in reversed(self._handles):
             try:
                 h.close()

@@ -4,19 +4,18 @@ A world process and N agent processes exchange *exactly the messages of one
 lockstep round* of :mod:`world.world` / :mod:`agents.agent` and wait exactly
 where those wait, but compute nothing:
 
-* world (the router session, ``listen``): puts ``clock`` phase 1 (with the
-  latest event seq of every agent), waits for every ``ready/<i>``, puts
-  ``clock`` phase 2, waits for every ``cmd/<i>``, puts ``state``;
-  it answers ``get`` on ``sense/<i>`` with a ``sense`` reply of the real size
-  (own point, heading, one relative position per neighbour);
-* agent i (a client): on phase 1 ``get``s ``sense/<i>``, puts ``event/<i>``
-  when it "triggers" — at the ticks given (``swarm bench`` replays the
-  reference simulator's trigger pattern of the same scenario, which the
-  lockstep emulator reproduces exactly, so the event count is the
-  emulator's), or at a fixed fraction (ticks with (k + i) % every == 0,
-  k ≥ 1: 1/every of the agents each tick) — then ``ready/<i>``; on
+* world (the router session, ``listen``): opens tick k, answers the
+  ``sense/<i>`` queries held for it (a ``sense`` reply of the real size),
+  puts ``clock`` phase 1 (with every agent's latest event seq), waits for
+  every ``ready/<i>``, puts ``clock`` phase 2, waits for every ``cmd/<i>``,
+  puts ``state``;
+* agent i (a client): on phase 1 reads the reply of the ``sense/<i>`` query
+  it sent with its last cmd, puts ``event/<i>`` when it "triggers" — at the
+  ticks given (``swarm bench`` replays the reference simulator's trigger
+  pattern, which the lockstep emulator reproduces exactly), or at ticks with
+  (k + i) % every == 0, k ≥ 1 — then ``ready/<i>``; on
   phase 2 waits for the events of its neighbours that the clock announces,
-  then puts ``cmd/<i>``;
+  then puts ``cmd/<i>`` and sends the next tick's sense query (``ahead``);
 * the same keys under ``swarm/<run>/``, payloads built with
   :func:`swarm.protocol.encode` with dummy values of the real shapes, the
   same :class:`~swarm.transport.zenoh_backend.ZenohTransport` settings
@@ -69,6 +68,7 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
                every: int = EVERY_DEFAULT) -> int:
     import msgpack
     from swarm.protocol import encode, keys
+    from swarm.transport.base import Deferred
     sc, nbrs, pose_dim = rounds.shapes(scenario, sets)
     n, dim = sc.n, sc.dim
     timeout = sc.emulator["phase_timeout_s"]
@@ -89,10 +89,17 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
         parsed = keys.parse(key, n)
         return parsed[1] if parsed is not None and parsed[0] == name else None
 
+    asked: dict = {}      # agent -> its query for the next tick (sent with its cmd), as the world holds it
+
     def on_sense(key: str, payload: bytes):
         i = sender(key, "sense")
         if i is None:
             return None
+        q = msgpack.unpackb(payload)
+        with cond:
+            if q.get("ahead") and q["k"] == state["k"] + 1:
+                asked[i] = d = Deferred()
+                return d
         return encode("sense", i=i, k=state["k"], p=p[i], theta=0.25, r=r[i])
 
     def on_ready(key: str, payload: bytes):
@@ -150,6 +157,10 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
             state["ready"] = set()
             state["cmds"] = set()
             expect = set(state["alive"])
+            due = list(asked.items())
+            asked.clear()
+        for i, d in due:
+            d.resolve(encode("sense", i=i, k=k, p=p[i], theta=0.25, r=r[i]))
         clock(k, 1)
         ok = wait("ready", time.monotonic() + timeout, expect)
         t1 = time.perf_counter()
@@ -238,7 +249,7 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
     handles.append(t.watch_liveliness(keys.ALIVE_WORLD, on_world, history=True))
     handles.append(t.liveliness_token(keys.alive(i)))
     k_sense, k_event, k_ready, k_cmd = keys.sense(i), keys.event(i), keys.ready(i), keys.cmd(i)
-    sense_q = encode("sense_q", i=i, k=0, nbrs=nbrs)
+    asked = None          # (tick, replies) of the sense query sent with the last cmd
     seq = 0
     zero = [0.0] * dim
     tel = dummy_telemetry(sc)
@@ -258,9 +269,11 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
                 break
             k = m["k"]
             if m["phase"] == 1:
-                sense_q = encode("sense_q", i=i, k=k, nbrs=nbrs)
-                for reply in t.get(k_sense, sense_q, timeout_s=timeout):
+                if asked is None or asked[0] != k:
+                    asked = (k, t.get_async(k_sense, encode("sense_q", i=i, k=k, nbrs=nbrs), timeout_s=timeout))
+                for reply in asked[1].result():
                     msgpack.unpackb(reply)
+                asked = None
                 fired = rounds.fires_at(fires, i, k, every)
                 if fired:
                     seq += 1
@@ -280,6 +293,8 @@ def agent_main(scenario: str, sets: list[str], *, i: int, run: str, connect: str
                     need.clear()
                 t.put(k_cmd, encode("cmd", i=i, k=k, u=[0.01 * (d + 1) for d in range(dim)], cmd=[0.1, -0.2],
                                     tel=tel, period_s=0.0, seq=seq))
+                asked = (k + 1, t.get_async(k_sense, encode("sense_q", i=i, k=k + 1, nbrs=nbrs, ahead=True),
+                                            timeout_s=2 * timeout + 1.0))
     except KeyboardInterrupt:
         code = 130
     finally:

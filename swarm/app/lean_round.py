@@ -7,18 +7,20 @@ fewest hand-offs zenoh-python allows, and no control work:
   (``listen``), every agent a client of it, configured as the emulator's
   (:func:`swarm.transport.zenoh_backend.build_config_entries`; agents on the
   compact ``ZENOH_RUNTIME`` as ``SWARM_ZENOH_RUNTIME`` says, the router never);
-* **the world** puts ``clock`` phase 1, waits for every ``ready/<i>``, puts
-  ``clock`` phase 2 (with every agent's latest event seq), waits for every
-  ``cmd/<i>``.  It counts readies and cmds in plain callbacks that only
-  increment and signal (run on Zenoh's receive threads, ``indirect=False``);
-  its ``sense/<i>`` queryable answers a ``sense`` reply of the real size in
-  the same kind of callback;
+* **the world** opens tick k, answers the sense queries held for it, puts
+  ``clock`` phase 1, waits for every ``ready/<i>``, puts ``clock`` phase 2
+  (with every agent's latest event seq), waits for every ``cmd/<i>``.  It
+  counts readies and cmds in plain callbacks that only increment and signal
+  (run on Zenoh's receive threads, ``indirect=False``); its ``sense/<i>``
+  queryable answers a ``sense`` reply of the real size in the same kind of
+  callback, or holds a query asked ahead for the next tick until it opens;
 * **agent i**'s main thread pulls its clock and its neighbours' events from
   ``zenoh.handlers.FifoChannel`` subscribers (no extra Python thread, no
-  dispatcher, no condition variable): on phase 1 it ``get``\\ s ``sense/<i>``
-  (waiting for every reply, as the emulator does), puts ``event/<i>`` when it
-  triggers and ``ready/<i>``; on phase 2 it receives the events the clock
-  announces from its neighbours, then puts ``cmd/<i>``;
+  dispatcher, no condition variable): on phase 1 it reads the reply of the
+  ``sense/<i>`` query it sent ahead (waiting for every reply, as the emulator
+  does), puts ``event/<i>`` when it triggers and ``ready/<i>``; on phase 2 it
+  receives the events the clock announces from its neighbours, puts
+  ``cmd/<i>`` and sends the next tick's query (``ahead``);
 * the emulator's keys under ``swarm/<run>/`` and payloads of its sizes
   (:mod:`swarm.app.rounds`); events at the reference simulator's trigger ticks
   (``swarm bench``) or every ``every``-th tick;
@@ -98,11 +100,23 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
     def sender(key) -> int:
         return int(str(key)[plen:].rsplit("/", 1)[1])
 
+    asked: dict = {}      # agent -> its query for the next tick (sent with its cmd)
+
+    def answer(query, i: int, k: int) -> None:
+        m = sense_m[i]
+        m["k"] = k
+        query.reply(query.key_expr, packb(m), encoding=sense_enc)
+        query.drop()
+
     def on_sense(query):
         i = sender(query.key_expr)
-        m = sense_m[i]
-        m["k"] = box["k"]
-        query.reply(query.key_expr, packb(m), encoding=sense_enc)
+        q = unpackb(query.payload.to_bytes())
+        with lock:
+            k = box["k"]
+            if q.get("ahead") and q["k"] == k + 1:
+                asked[i] = query          # answered as tick k + 1 opens
+                return
+        answer(query, i, k)
 
     def on_ready(sample):
         m = unpackb(sample.payload.to_bytes())
@@ -149,6 +163,12 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
             box.update(k=k, ready=0, cmds=0)
             ready_ev.clear()
             cmd_ev.clear()
+            due = list(asked.items())
+            asked.clear()
+        while due:
+            i, query = due.pop()
+            answer(query, i, k)
+        query = None              # (a query is finalised when its last reference goes)
         clock(k, 1)
         ok = ready_ev.wait(timeout)
         clock(k, 2)
@@ -168,6 +188,11 @@ def world_main(scenario: str, sets: list[str], *, run: str, listen: str, ticks: 
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
         try:
+            with lock:
+                due = list(asked.values())
+                asked.clear()
+            for query in due:
+                query.drop()
             clock(box["k"], 0, end=True)
             deadline = time.monotonic() + 3.0   # let the agents hear the end and report before the router goes
             while box["alive"] > 0 and time.monotonic() < deadline:
@@ -216,6 +241,9 @@ def agent_main(i: int, *, sc, nbrs_all: list[list[int]], run: str, connect: str,
     token = session.liveliness().declare_token(pre + keys.alive(i))
     got = {j: 0 for j in nbrs}
     seq = sent = recv = events = ticks = 0
+    ahead_m = dict(q_m, ahead=True)
+    asked = None                  # (tick, replies) of the sense query sent with the last cmd
+    ask_timeout_s = 2 * sc.emulator["phase_timeout_s"] + 1.0
     before = None
     last_k = -1
     try:
@@ -228,12 +256,15 @@ def agent_main(i: int, *, sc, nbrs_all: list[list[int]], run: str, connect: str,
             recv += 1
             k = m["k"]
             if m["phase"] == 1:
-                q_m["k"] = k
-                for reply in session.get(k_sense, payload=packb(q_m), encoding=sense_q_enc):
+                if asked is None or asked[0] != k:
+                    q_m["k"] = k
+                    asked = (k, session.get(k_sense, payload=packb(q_m), encoding=sense_q_enc))
+                sent += 1                 # (a query counts once its reply is taken: the last one sent ahead is not)
+                for reply in asked[1]:
                     if reply.ok is not None:
                         unpackb(reply.ok.payload.to_bytes())
                         recv += 1
-                sent += 1
+                asked = None
                 fired = rounds.fires_at(fires, i, k, every)
                 if fired:
                     seq += 1
@@ -258,6 +289,9 @@ def agent_main(i: int, *, sc, nbrs_all: list[list[int]], run: str, connect: str,
                 pub_cmd.put(packb(cmd_m))
                 sent += 1
                 ticks += 1
+                ahead_m["k"] = k + 1      # the next tick's query, answered as the world opens it
+                asked = (k + 1, session.get(k_sense, payload=packb(ahead_m), encoding=sense_q_enc,
+                                            timeout=ask_timeout_s))
         counts = rounds.since(before) if before is not None else {"voluntary": None, "involuntary": None}
         Path(report_dir, f"agent-{i}.json").write_text(json.dumps(
             {"i": i, "ticks": ticks, "sent": sent, "recv": recv, "events": events, "wakeups": counts}))
