@@ -152,21 +152,22 @@ class World:
 
     # -- callbacks ---------------------------------------------------------------
 
-    def _index(self, key: str, name: str) -> int | None:
-        """The agent id a ``name`` key names; None (counted) for a key the protocol
-        does not declare or an id outside 0..N−1."""
+    def _receive(self, key: str, payload: bytes, name: str, schema: str | None = None) -> tuple[int, dict] | None:
+        """The sender and the decoded message on a ``name`` key (``cmd/3`` → 3), of
+        schema ``schema`` (default ``name``); None (counted) for a key the protocol
+        does not declare, an id outside 0..N−1, or a message its decoder refuses."""
         i = self.codec.index(key, name)
         if i is None:
             self.dec.reject(key, "key")
-        return i
+            return None
+        m = self.dec.decode(schema or name, payload, key, sender=i)
+        return None if m is None else (i, m)
 
     def _on_sense(self, key: str, payload: bytes) -> bytes | Deferred | None:
-        i = self._index(key, "sense")
-        if i is None:
+        got = self._receive(key, payload, "sense", "sense_q")
+        if got is None:
             return None
-        q = self.dec.decode("sense_q", payload, key, sender=i)
-        if q is None:
-            return None
+        i, q = got
         nbrs = q["nbrs"]
         if self.mode == "lockstep":
             with self._lock:
@@ -256,12 +257,10 @@ class World:
                 del ann[q]
 
     def _on_ready(self, key: str, payload: bytes) -> None:
-        i = self._index(key, "ready")
-        if i is None:
+        got = self._receive(key, payload, "ready")
+        if got is None:
             return
-        m = self.dec.decode("ready", payload, key, sender=i)
-        if m is None:
-            return
+        i, m = got
         k, s = m["k"], m["seq"]
         with self._lock:
             why = self._plausible(i, k, s, payload, self._last_ready, self._ready_seq, self._last_cmd, self._cmd_seq)
@@ -282,12 +281,10 @@ class World:
                 self._arrived(self._ready, i)
 
     def _on_cmd(self, key: str, payload: bytes) -> None:
-        i = self._index(key, "cmd")
-        if i is None:
+        got = self._receive(key, payload, "cmd")
+        if got is None:
             return
-        m = self.dec.decode("cmd", payload, key, sender=i)
-        if m is None:
-            return
+        i, m = got
         # the names and kinds of the telemetry are the run's controller's
         tel = self._check_tel(m["tel"])
         if tel is None:
@@ -320,12 +317,10 @@ class World:
 
     def _on_event(self, key: str, payload: bytes) -> None:
         """An agent's event: it must be one its readies (realtime: cmds) announce."""
-        i = self._index(key, "event")
-        if i is None:
+        got = self._receive(key, payload, "event")
+        if got is None:
             return
-        m = self.dec.decode("event", payload, key, sender=i)
-        if m is None:
-            return
+        i, m = got
         s, k = m["seq"], m["k"]
         with self._lock:
             a = self._announced_ev[i].pop(s, None)
@@ -363,12 +358,10 @@ class World:
                 self.state_log.append({"tick": k, "agent": i, "state": state})
 
     def _on_stats(self, key: str, payload: bytes) -> None:
-        i = self._index(key, "stats")
-        if i is None:
+        got = self._receive(key, payload, "stats")
+        if got is None:
             return
-        m = self.dec.decode("stats", payload, key, sender=i)
-        if m is None:
-            return
+        i, m = got
         with self._lock:
             if not self._finishing:
                 self.findings.add("report-before-end", key)    # it heard an end the world did not put
