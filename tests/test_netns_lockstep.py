@@ -88,10 +88,12 @@ def test_lockstep_across_three_hosts_equals_single_host(net, tmp_path):
 
     if nft_unavailable():
         pytest.skip(nft_unavailable())
-    sc, out2, dropped = _run_across(net, tmp_path, "lossy", "paper-complete", sets, drop_on="b")
-    s2 = results.read_summary(out2)
-    assert s2["complete"] and dropped > 0
     # TCP retransmits what nftables drops and lockstep waits for it: the same trajectory.
+    # (TCP's backoff can hold a segment for several seconds: a phase timeout above it.)
+    sc, out2, dropped = _run_across(net, tmp_path, "lossy", "paper-complete",
+                                    sets + ["emulator.phase_timeout_s=30"], drop_on="b")
+    s2 = results.read_summary(out2)
+    assert s2["complete"] and dropped > 0 and sum(s2["agents"]["timeouts"]) == 0
     np.testing.assert_allclose(results.read_trajectory(out2)["p"], ref["_arrays"]["p"], rtol=0, atol=1e-9)
 
 
