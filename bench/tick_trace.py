@@ -3,17 +3,17 @@
 Runs a command (``swarm run …`` or ``python -m swarm.app.floor run …``) with a
 ``sitecustomize`` (on a temporary ``PYTHONPATH``) that stamps, in every process
 that opens a :class:`~swarm.transport.zenoh_backend.ZenohTransport`, each
-``put`` (by key kind), each ``get`` (start, end), and each user callback
+``put`` (by key kind), each query's reply read (start, end), and each user callback
 (start, end, by key kind) with ``time.perf_counter()`` — CLOCK_MONOTONIC, one
 clock for all processes of a machine — and writes them when the transport
 closes.  The emulator and the floor share that transport, so the same hops
 are stamped in both, and the script lines them up tick by tick:
 
 ==============  ==============================================================
-``wake1``       world's clock-1 put → the agent's ``get`` starts (clock
-                delivery, dispatcher hop, the agent's main thread waking)
-``sense``       the agent's ``get``: query, the world's answer, the reply
-``compute1``    ``get`` returns → the agent's ``ready`` put (parse, trigger, event)
+``wake1``       world's clock-1 put → the agent starts reading its sense reply
+                (clock delivery, the agent's main thread waking)
+``sense``       reading the reply of the query sent with the last cmd (or of a ``get``)
+``compute1``    the reply read → the agent's ``ready`` put (parse, trigger, event)
 ``ready_in``    ``ready`` put → the world's ``ready`` callback ends
 ``gap1``        the last ``ready`` callback → the world's clock-2 put
 ``wake2``       clock-2 put → the agent's ``cmd`` put (events, control, cmd)
@@ -72,15 +72,21 @@ if _DIR:
         return _put(self, key, payload)
     _T.put = put
 
-    _get = _T.get
-    def get(self, key, payload=b"", timeout_s=1.0):
-        tr = self._trace
-        tr.append((_pc(), "get0", _kind(key)))
-        try:
-            return _get(self, key, payload, timeout_s)
-        finally:
-            tr.append((_pc(), "get1", _kind(key)))
-    _T.get = get
+    class _Traced:                       # a query's replies, stamped as they are read
+        def __init__(self, pending, tr, kind):
+            self._p, self._tr, self._kind = pending, tr, kind
+
+        def result(self):
+            self._tr.append((_pc(), "get0", self._kind))
+            try:
+                return self._p.result()
+            finally:
+                self._tr.append((_pc(), "get1", self._kind))
+
+    _get_async = _T.get_async
+    def get_async(self, key, payload=b"", timeout_s=1.0):
+        return _Traced(_get_async(self, key, payload, timeout_s), self._trace, _kind(key))
+    _T.get_async = get_async                 # (get reads a get_async's result)
 
     def _wrap(self, fn):
         tr = self._trace
