@@ -233,6 +233,7 @@ def test_the_world_answers_a_sense_query_sent_ahead_as_it_opens_that_tick(tmp_pa
         return th
 
     world._snapshot(3, record=False)
+    world._answer_asked([True] * sc.n)                 # tick 3 open, waiting for everyone
     early: list = []
     th = ask(q(4, ahead=True), early)
     for now in (q(3, ahead=True), q(4), q(6, ahead=True)):
@@ -257,6 +258,7 @@ def test_the_world_answers_a_sense_query_sent_ahead_as_it_opens_that_tick(tmp_pa
     late: list = []
     th = ask(q(6, ahead=True), late)
     th.join(0.2)
+    assert agent.get("sense/0", q(5, ahead=True), timeout_s=0.05) == []   # (open, not waiting for 0: none)
     world._alive_at_end = world.alive.tolist()         # the end begins (World.finish)
     world._answer_asked()
     th.join(5.0)

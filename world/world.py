@@ -144,6 +144,7 @@ class World:
         self._switches: int | None = None                  # the world's wake-ups over its tick loop
         self._asked: dict[int, tuple[Deferred, list]] = {}  # agent -> its sense query for the next tick
         self._senses_ahead = 0                             # sense queries answered as their tick opened
+        self._waits_for: list | None = None                # the open tick's awaited agents, once known
 
     @property
     def _finishing(self) -> bool:
@@ -169,14 +170,15 @@ class World:
             return None
         i, q = got
         nbrs = q["nbrs"]
-        if self.mode == "lockstep":
+        if self.mode == "lockstep" and q.get("ahead"):
             with self._lock:
-                if q.get("ahead") and q["k"] == self.k + 1 and self._alive_at_end is None:
-                    # Asked with the agent's cmd: answered as the next tick opens (_answer_asked).
+                d, k, waits = None, q["k"], self._waits_for
+                if self._alive_at_end is None and (k == self.k + 1 or (k == self.k and waits is None)):
+                    # Asked with the agent's cmd: answered as that tick opens (_answer_asked).
                     d, old = Deferred(), self._asked.get(i)
                     self._asked[i] = (d, nbrs)
-                else:
-                    d = None
+                elif k == self.k and waits is not None and not waits[i]:
+                    return None                  # (the tick is open and does not wait for i: no early reply)
             if d is not None:
                 if old is not None:
                     old[0].resolve(None)         # (one held query per agent: a second one replaces it)
@@ -190,6 +192,7 @@ class World:
         world has moved on."""
         with self._lock:
             held, self._asked = self._asked, {}
+            self._waits_for = list(expect) if expect is not None else [False] * self.sc.n
         answered = 0
         for i, (d, nbrs) in held.items():
             if expect is not None and expect[i]:
@@ -502,6 +505,7 @@ class World:
         plist, thlist = p.tolist(), theta.tolist()
         with self._lock:
             self.k = k
+            self._waits_for = None      # (whom tick k waits for: known once _answer_asked has run)
             self._phase = 0             # (its clock is still to go out)
             self._p = p
             self._theta = theta
