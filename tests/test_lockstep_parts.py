@@ -12,6 +12,7 @@ import pytest
 
 from swarm import scenario
 from swarm.protocol import VERSION, encode
+from swarm.transport.inbox import QueueInbox
 
 
 def _load(name, sets=()):
@@ -25,6 +26,20 @@ class _NullTransport:
 
     def put(self, key, payload):
         pass
+
+
+class _AgentTransport(_NullTransport):
+    """What an Agent declares at start: pull inboxes, a world that is alive, its token."""
+
+    def subscribe_pull(self, key, capacity=1024):
+        return QueueInbox(capacity)
+
+    def watch_liveliness(self, key, cb, history=True):
+        cb(key, True)
+        return QueueInbox(1)
+
+    def liveliness_token(self, key):
+        return QueueInbox(1)
 
 
 def test_agent_takes_the_awaited_events_from_its_own_inboxes():
@@ -145,24 +160,13 @@ def test_a_clock_the_world_is_past_is_skipped_not_a_sensing_dropout():
     after a freeze) skips the tick: no dropout ready for a tick the world closed, so
     the next clock does not find that tick overtaken."""
     from agents.agent import Agent, AgentOptions
-    from swarm.transport.inbox import QueueInbox
     sc = _load("paper-complete")
 
-    class T(_NullTransport):
+    class T(_AgentTransport):
         puts: list = []
 
         def put(self, key, payload):
             self.puts.append(key)
-
-        def subscribe_pull(self, key, capacity=1024):
-            return QueueInbox(capacity)
-
-        def watch_liveliness(self, key, cb, history=True):
-            cb(key, True)
-            return QueueInbox(1)
-
-        def liveliness_token(self, key):
-            return QueueInbox(1)
 
         def get(self, key, payload=b"", timeout_s=1.0):
             return [encode("sense", i=0, k=9, p=[0.0, 0.0], theta=0.0, r=[[1.0, 0.0]] * 5)]
@@ -274,7 +278,6 @@ def test_an_agent_takes_the_reply_it_asked_ahead_for_only_for_that_tick_and_only
     import msgpack
     from agents.agent import Agent
     from swarm.clock import FakeClock
-    from swarm.transport.inbox import QueueInbox
     sc = _load("paper-complete")
 
     def sense(k):
@@ -287,19 +290,9 @@ def test_an_agent_takes_the_reply_it_asked_ahead_for_only_for_that_tick_and_only
         def result(self):
             return [sense(self.k)]
 
-    class T(_NullTransport):
+    class T(_AgentTransport):
         def __init__(self):
             self.gets, self.asks = [], []
-
-        def subscribe_pull(self, key, capacity=1024):
-            return QueueInbox(capacity)
-
-        def watch_liveliness(self, key, cb, history=True):
-            cb(key, True)
-            return QueueInbox(1)
-
-        def liveliness_token(self, key):
-            return QueueInbox(1)
 
         def get(self, key, payload=b"", timeout_s=1.0):
             m = msgpack.unpackb(payload)
